@@ -115,27 +115,22 @@ def _rss_mb() -> float:
     return float("nan")
 
 
-def _shifted(rec_iter, dt_ns: int):
-    from dataclasses import replace
-
-    for r in rec_iter:
-        yield replace(r, t_ns=r.t_ns + dt_ns) if dt_ns else r
-
-
 def bench_nav(
     recording: Path = typer.Argument(..., help="Recording with LIDAR and IMU (e.g. a `saa sim flight` bag)."),
     config: Path = typer.Option(None, "--config", help="NavConfig YAML."),
     max_scans: int = typer.Option(0, "--max-scans", help="Stop the comparison after this many scans (0 = all)."),
     memory_minutes: float = typer.Option(
-        30.0, "--memory-minutes", help="Simulated minutes of the fused memory run (the recording is looped)."
+        30.0, "--memory-minutes", help="Length of the simulated flight of the memory run (0 = skip it)."
     ),
+    memory_seed: int = typer.Option(11, "--memory-seed", help="Seed of the memory run's simulated flight."),
 ) -> None:
     """Fused vs KISS-ICP-only on the same scans: per-scan latency, throughput, ATE, and RSS growth over a long run.
 
     Both localizers see every record in the same order, interleaved, so that load from other processes hits both
     alike. Latency of a scan = the time of the ``process`` call that completed it; throughput = scans per second of
-    all processing time (IMU handling included). The memory run loops the recording with continuing time (the jump
-    back to the start at each loop exercises the re-initialisation).
+    all processing time (IMU handling included). The memory run feeds the fused localizer one continuous simulated
+    flight of ``--memory-minutes`` (generated while it runs, nothing stored: a looped recording would teleport the
+    vehicle at every loop and measure re-initialisations instead of a flight).
     """
     from rich.console import Console
     from rich.table import Table
@@ -214,45 +209,63 @@ def bench_nav(
     console.print(f"skipped (fused): {locs['fused'].skipped.summary()}")
     del locs, states
 
-    if memory_minutes <= 0 or span_s <= 0:
+    if memory_minutes <= 0:
         return
-    # Memory: fused alone over a long simulated run, looping the recording with continuing time.
-    loop_ns = int((span_s + 1.0) * 1e9)
+    _memory_run(console, config, memory_minutes, memory_seed)
+
+
+def _memory_run(console, config: Path | None, minutes: float, seed: int) -> None:
+    """Resident-memory growth of the fused localizer over one continuous simulated flight (thesis rig, city)."""
+    import yaml
+    from tqdm import tqdm
+
+    from eval.sim.config import FlightConfig
+    from eval.sim.flight import plan_flight, simulate_flight
+    from hw.records import LidarScan, PoseStamped
+    from saa_nav import Localizer, NavConfig
+
+    sim = FlightConfig(seed=seed, duration_s=minutes * 60.0, intruder=False)
+    cfg = NavConfig()
+    if config is not None:
+        with open(config) as fh:
+            cfg = NavConfig.from_yaml_dict(yaml.safe_load(fh))
+    cfg = cfg.with_extrinsics(T_body_lidar=sim.rig.T_body_lidar)
     loc = Localizer(cfg, "fused")
+    warm_s = min(60.0, 0.1 * sim.duration_s)  # imports, map and smoother window filled
     rss0 = None
-    samples = []
-    target_s = memory_minutes * 60.0
+    samples = []  # (sim minute, RSS MB)
+    next_sample_s = 0.0
     t_wall = time.perf_counter()
-    loop = 0
-    with tqdm(total=round(target_s), unit=" sim s", desc="memory run", leave=False) as bar:
-        done_s = 0.0
-        while done_s < target_s:
-            with open_recording(recording) as rec:
-                n = 0
-                for r in _shifted(iter(rec), loop * loop_ns):
-                    loc.process(r)
-                    if isinstance(r, LidarScan):
-                        n += 1
-                        if max_scans and n >= max_scans:
-                            break
-                    sim_s = loop * (span_s + 1.0) + (r.t_ns - loop * loop_ns - first_ns) * 1e-9
-                    if sim_s - done_s >= 1.0:
-                        bar.update(round(sim_s - done_s))
-                        done_s = sim_s
-                        if done_s >= target_s:
-                            break
-            loop += 1
-            if rss0 is None:
-                rss0 = _rss_mb()  # after the first loop: imports, map and smoother warmed up
-            samples.append(_rss_mb())
+    n_scans = 0
+    last_s = 0.0
+    with tqdm(total=round(sim.duration_s), unit=" sim s", desc="memory run", leave=False) as bar:
+        for r in simulate_flight(sim, plan_flight(sim)):
+            if isinstance(r, PoseStamped):
+                continue
+            loc.process(r)
+            if not isinstance(r, LidarScan):
+                continue
+            n_scans += 1
+            t_s = (r.t_ns - sim.start_time_ns) * 1e-9
+            bar.update(max(0, round(t_s) - round(last_s)))
+            last_s = t_s
+            if rss0 is None and t_s >= warm_s:
+                rss0 = _rss_mb()
+            if t_s >= next_sample_s:
+                samples.append((t_s / 60.0, _rss_mb()))
+                next_sample_s += max(30.0, sim.duration_s / 30.0)
+    loc.finish()
     wall = time.perf_counter() - t_wall
     rss1 = _rss_mb()
+    if rss0 is None:
+        rss0 = samples[0][1] if samples else rss1
     console.print(
-        f"memory: {done_s / 60:.1f} simulated min in {loop} loop(s), {wall:.0f} s wall; RSS after the first loop "
-        f"{rss0:.1f} MB, at the end {rss1:.1f} MB, growth {rss1 - rss0:+.1f} MB (target < 50 MB); "
-        f"max {max(samples):.1f} MB; re-initialisations {loc.reinitializations}"
+        f"memory: one continuous simulated flight of {last_s / 60:.1f} min ({n_scans} scans, seed {seed}) in "
+        f"{wall:.0f} s wall; RSS after the first {warm_s:.0f} s {rss0:.1f} MB, at the end {rss1:.1f} MB, growth "
+        f"{rss1 - rss0:+.1f} MB (target < 50 MB); max {max(v for _, v in samples):.1f} MB; "
+        f"re-initialisations {loc.reinitializations}"
     )
-    console.print("RSS per loop (MB): " + ", ".join(f"{v:.1f}" for v in samples))
+    console.print("RSS (min: MB): " + ", ".join(f"{m:.1f}: {v:.1f}" for m, v in samples))
 
 
 def register(app: typer.Typer) -> None:

@@ -56,6 +56,15 @@ class KissSettings(_Strict):
     # from the IMU prediction's covariance instead.
     guided_min_threshold_m: float = Field(0.3, gt=0)
     guided_lever_m: float = Field(20.0, gt=0, description="typical range at which a rotation error is felt")
+    # Fused mode only, when the IMU guess is confident (threshold at guided_min_threshold_m, no widening): the guess
+    # is within a few cm, so ICP only polishes it and the IMU carries the motion between scans. Such a scan is
+    # registered with a sparser source (voxel guided_source_voxel_factor x voxel_size_m instead of KISS-ICP's 1.5x)
+    # and to a 1 mm / 1 mrad step (KISS-ICP: 0.1 mm), both far below the LIDAR factor's 5 cm sigma (bench nav on a
+    # 120 s flight: same ATE at about half the ICP time). Re-acquisition (blackout, re-initialisation, uncertain
+    # guess) uses KISS-ICP's own settings. Capping the iteration count instead was rejected: a capped ICP stops
+    # short of the map and biases every LIDAR factor toward the IMU guess (after an IMU fault the error grew).
+    guided_convergence_criterion: float = Field(1e-3, gt=0)
+    guided_source_voxel_factor: float = Field(3.0, ge=1.5, description="source voxel / map voxel, confident guess")
 
     @model_validator(mode="after")
     def _ranges(self):

@@ -218,13 +218,19 @@ class GuidedKissICP:
     def __init__(self, settings: KissSettings) -> None:
         from kiss_icp.mapping import get_voxel_hash_map
         from kiss_icp.preprocess import get_preprocessor
-        from kiss_icp.registration import get_registration
+        from kiss_icp.registration import Registration, get_registration
         from kiss_icp.threshold import get_threshold_estimator
 
         self.settings = settings
         self.config = kiss_config(settings)
         self.preprocessor = get_preprocessor(self.config)
         self.registration = get_registration(self.config)
+        # Looser convergence for a confident IMU guess (see KissSettings.guided_convergence_criterion).
+        self.registration_guided = Registration(
+            max_num_iterations=settings.max_num_iterations,
+            convergence_criterion=settings.guided_convergence_criterion,
+            max_num_threads=settings.max_num_threads,
+        )
         self.local_map = get_voxel_hash_map(self.config)
         self.adaptive_threshold = get_threshold_estimator(self.config)
         self._get_threshold_estimator = get_threshold_estimator
@@ -233,12 +239,12 @@ class GuidedKissICP:
     def map_empty(self) -> bool:
         return bool(self.local_map.empty())
 
-    def voxelize(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """KISS-ICP's double voxelisation: (source at 1.5 voxel, frame_downsample at 0.5 voxel)."""
+    def voxelize(self, frame: np.ndarray, source_factor: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+        """KISS-ICP's double voxelisation: (source at ``source_factor`` (1.5) voxel, frame_downsample at 0.5 voxel)."""
         from kiss_icp.voxelization import voxel_down_sample
 
         frame_downsample = voxel_down_sample(frame, self.settings.voxel_size_m * 0.5)
-        source = voxel_down_sample(frame_downsample, self.settings.voxel_size_m * 1.5)
+        source = voxel_down_sample(frame_downsample, self.settings.voxel_size_m * source_factor)
         return source, frame_downsample
 
     def register(
@@ -249,6 +255,7 @@ class GuidedKissICP:
         scan_motion_lidar: np.ndarray,
         threshold_scale: float = 1.0,
         threshold_m: float | None = None,
+        confident: bool = False,
     ) -> RegistrationResult:
         """Deskew with ``scan_motion_lidar`` and register to the map starting at ``T_world_lidar_guess``.
 
@@ -256,6 +263,8 @@ class GuidedKissICP:
         scan_motion_lidar: 4x4 LIDAR motion from scan start to scan end, ``T_lidar(start)^-1 T_lidar(end)``.
         threshold_scale: widens the correspondence distance (used after a blackout or a re-initialisation).
         threshold_m: the kernel sigma to use instead of KISS-ICP's adaptive one (correspondences up to 3 sigma).
+        confident: the guess is good to a few cm (IMU prediction, tight threshold): sparser source, looser
+            convergence (see :class:`KissSettings`).
         Returns the LIDAR pose at scan end. An empty map returns the guess (the caller then seeds the map).
         """
         # Records hold read-only arrays; KISS-ICP's pybind conversion needs writeable ones.
@@ -273,20 +282,27 @@ class GuidedKissICP:
         frame = self.preprocessor.preprocess(pts, ts, np.asarray(scan_motion_lidar, dtype=np.float64))
         if frame.shape[0] == 0:
             raise NavError("GuidedKissICP.register: no points left after range filtering")
-        source, frame_downsample = self.voxelize(frame)
+        source, frame_downsample = self.voxelize(
+            frame, self.settings.guided_source_voxel_factor if confident else 1.5
+        )
         guess = np.asarray(T_world_lidar_guess, dtype=np.float64)
         if self.local_map.empty():
             return RegistrationResult(guess.copy(), guess.copy(), source, frame_downsample, pts.shape[0])
         sigma = threshold_m if threshold_m is not None else float(self.adaptive_threshold.get_threshold())
         sigma *= threshold_scale
-        new_pose = self.registration.align_points_to_map(
-            points=source,
-            voxel_map=self.local_map,
-            initial_guess=guess,
-            max_correspondance_distance=3.0 * sigma,
-            kernel=sigma,
-        )
+        new_pose = self._align(self.registration_guided if confident else self.registration, source, guess, sigma)
         return RegistrationResult(np.asarray(new_pose), guess.copy(), source, frame_downsample, pts.shape[0])
+
+    def _align(self, registration, source: np.ndarray, guess: np.ndarray, sigma: float) -> np.ndarray:
+        return np.asarray(
+            registration.align_points_to_map(
+                points=source,
+                voxel_map=self.local_map,
+                initial_guess=guess,
+                max_correspondance_distance=3.0 * sigma,
+                kernel=sigma,
+            )
+        )
 
     def integrate(self, result: RegistrationResult, T_world_lidar: np.ndarray, update_threshold: bool = True) -> None:
         """Add the scan to the map at ``T_world_lidar`` and feed the adaptive threshold with the model deviation."""

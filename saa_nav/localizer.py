@@ -323,13 +323,16 @@ class Localizer:
     ):
         ts = relative_timestamps(scan.t_offset_ns, self.cfg.kiss.deskew)
         thr = None
+        confident = False
         if cov_guess is not None:
             k = self.cfg.kiss
             d = np.sqrt(np.clip(np.diag(cov_guess), 0.0, None))
-            thr = float(
-                np.clip(d[3:6].max() + d[0:3].max() * k.guided_lever_m, k.guided_min_threshold_m, k.initial_threshold_m)
-            )
-        reg = self.front.register(scan.points_xyz, ts, T_wb_guess @ self.T_body_lidar, motion_lidar, scale, thr)
+            spread = float(d[3:6].max() + d[0:3].max() * k.guided_lever_m)
+            thr = float(np.clip(spread, k.guided_min_threshold_m, k.initial_threshold_m))
+            confident = scale == 1.0 and spread <= k.guided_min_threshold_m
+        reg = self.front.register(
+            scan.points_xyz, ts, T_wb_guess @ self.T_body_lidar, motion_lidar, scale, thr, confident=confident
+        )
         return reg, reg.T_world_lidar @ self.T_lidar_body
 
     def _update_features(self, reg, T_wb: np.ndarray) -> None:

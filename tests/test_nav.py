@@ -228,6 +228,27 @@ def test_guided_icp_survives_equal_timestamps_and_nan_points():
         icp.register(moved, np.array([0.0, 0.1, 0.2]), np.eye(4), np.eye(4))
 
 
+def test_confident_guess_registers_a_sparser_source_to_the_same_pose():
+    """A confident IMU guess uses the sparser source and looser convergence (speed); the pose must not move."""
+    scan = _box_scan(0)
+    settings = KissSettings(voxel_size_m=0.5)
+    T_true = transform_from_xyz_rpy([0.3, -0.2, 0.05], [0.0, 0.0, 0.03])
+    moved = (np.array(scan.points_xyz) - T_true[:3, 3]) @ T_true[:3, :3]
+    guess = T_true @ transform_from_xyz_rpy([0.04, -0.03, 0.01], [0, 0, 0.004])  # a few cm off, like an IMU guess
+    poses, sizes = [], []
+    for confident in (False, True):
+        icp = GuidedKissICP(settings)
+        r0 = icp.register(np.array(scan.points_xyz), np.zeros(0), np.eye(4), np.eye(4))
+        icp.integrate(r0, np.eye(4))
+        r1 = icp.register(moved, np.zeros(0), guess, np.eye(4), threshold_m=0.3, confident=confident)
+        poses.append(r1.T_world_lidar)
+        sizes.append(r1.source_lidar.shape[0])
+    assert sizes[1] < 0.6 * sizes[0]  # 3x instead of 1.5x the map voxel
+    for T in poses:
+        assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.01
+    assert np.linalg.norm(poses[1][:3, 3] - poses[0][:3, 3]) < 0.005
+
+
 def test_imu_sample_out_of_order_and_duplicates_are_counted():
     loc = Localizer(NavConfig(), mode="fused")
     acc, gyr = np.array([0.0, 0.0, G]), np.zeros(3)
