@@ -24,6 +24,10 @@ def saa_eval(
     tracks: Path = typer.Option(None, "--tracks", help="Folder of real drone tracks (default: shared/data/uav_tracks)."),
     tracker: str = typer.Option(None, "--tracker", help="factor_graph (default), cv_kf, thesis_kf or simple_cv."),
     examples: int = typer.Option(6, "--examples", min=0, help="Encounters drawn top-down in examples.png."),
+    only: str = typer.Option(
+        None, "--only", help="Fly only these encounter indices of the N drawn (comma-separated, e.g. 28,69): rerun "
+        "single encounters of a battery exactly as they were drawn.",
+    ),
 ) -> None:
     """Fly N encounters under all three policies and write metrics.json, report.json, encounters.csv and plots."""
     import json
@@ -59,6 +63,15 @@ def saa_eval(
     except ValueError as err:
         raise ConfigError(f"{config or 'defaults'}: encounters: {err}") from err
 
+    picked = None
+    if only is not None:
+        try:
+            picked = sorted({int(x) for x in only.split(",") if x.strip()})
+        except ValueError as err:
+            raise ConfigError(f"--only: expected comma-separated encounter indices, got {only!r}") from err
+        if not picked or any(not 0 <= i < encounters for i in picked):
+            raise ConfigError(f"--only: indices must be in 0..{encounters - 1}, got {only!r}")
+
     tracks_dir = tracks or _default_tracks()
     real = None
     if tracks_dir.is_dir():
@@ -75,9 +88,11 @@ def saa_eval(
                        sort_keys=False)
     )
     specs = enc.generate_encounters(encounters, seed, ecfg, real)
+    if picked is not None:
+        specs = [specs[i] for i in picked]
     n_workers = workers or (os.cpu_count() or 1)
     where = f"Ray ({ray})" if ray is not None else f"{n_workers} process(es)"
-    console.print(f"{encounters} encounters x {len(enc.POLICIES)} policies on {where}, tracker {ecfg.tracker}")
+    console.print(f"{len(specs)} encounters x {len(enc.POLICIES)} policies on {where}, tracker {ecfg.tracker}")
     t0 = time.perf_counter()
     with tqdm(total=len(specs), unit="enc") as bar:
         rows = enc.run_battery(specs, ecfg, gcfg, workers=n_workers, ray_address=ray, progress=bar.update)
@@ -90,7 +105,7 @@ def saa_eval(
     enc.write_encounter_table(rows, out / "encounters.csv")
     enc.write_plots(rows, specs, out, ecfg, gcfg, n_examples=examples)
 
-    table = Table(title=f"saa-eval: {encounters} encounters, {metrics['feasible']} feasible ({wall:.0f} s)")
+    table = Table(title=f"saa-eval: {len(specs)} encounters, {metrics['feasible']} feasible ({wall:.0f} s)")
     for col in ("policy", "NMAC rate", "LoWC rate", "NMAC RR", "NMAC in env.", "RR in env.", "min sep p5",
                 "dev p95", "return p95", "jerk p95"):
         table.add_column(col, justify="right")

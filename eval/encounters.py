@@ -4,7 +4,13 @@ answering its setpoints like an ArduCopter in GUIDED (``eval.autopilot_model``, 
 recording: lag, acceleration and jerk limits, the 3 s GUID_TIMEOUT).
 
 Per encounter and policy: minimum 3-D separation, NMAC and loss of well clear, maximum cross-track deviation from the
-nominal path, extra path length, time to return within 0.5 m of the path, peak jerk. Aggregates (see
+nominal path, extra path length, time to return within 0.5 m of the path (the longest excursion beyond 0.5 m,
+excursions less than ``return_settle_s`` apart counting as one), peak jerk.
+
+Latency. The simulated sensing-to-actuation latency is GuidanceConfig.latency_s (0.5 s): a scan's tracker output
+reaches guidance ``sensing_delay_s`` (0.2 s) after the scan, the setpoint reaches the autopilot ``actuation_delay_s``
+later (by default the rest, 0.25 s) and the autopilot model adds its own fitted 0.05 s transport delay before the
+vehicle responds. (Until session 3 the setpoint went straight to the autopilot: 0.25 s in all.) Aggregates (see
 :func:`aggregate`): rates, risk ratios (equipped / unequipped), split by closing speed, and the kinematic feasibility
 envelope (issue 7):
 
@@ -85,8 +91,19 @@ class EncounterConfig(_Strict):
     min_cpa_time_s: float = Field(6.0, gt=0, description="earliest nominal CPA time, s")
     after_cpa_s: float = Field(14.0, gt=0, description="simulated time after the nominal CPA (return), s")
     sensing_delay_s: float = Field(0.2, ge=0, description="scan integration + perception + tracking, s")
+    actuation_delay_s: float | None = Field(
+        None, ge=0,
+        description="guidance setpoint to autopilot arrival (companion computer + MAVLink link), s. None: whatever "
+        "makes sensing_delay_s + this + the autopilot model's own delay equal GuidanceConfig.latency_s, so the "
+        "simulated sensing-to-actuation latency is the one the guidance and the feasibility envelope assume",
+    )
     detect_run_scans: int = Field(3, ge=1, description="consecutive detectable scans that make an intruder detectable")
     return_tolerance_m: float = Field(0.5, gt=0)
+    return_settle_s: float = Field(
+        2.0, ge=0,
+        description="excursions beyond return_tolerance_m separated by less than this on the path count as one "
+        "return (the time to return is the longest one), s",
+    )
     autopilot_substep_s: float = Field(0.02, gt=0, le=0.05, description="autopilot model integration step, s")
     clutter: bool = True
     tracker: Literal["factor_graph", "cv_kf", "thesis_kf", "simple_cv"] = Field(
@@ -509,8 +526,11 @@ def run_encounter(
         spec.waypoints_m, spec.own_speed_mps, start_velocity_mps=v0, max_accel_mps2=0.8 * g.limits.max_accel_mps2
     )
     guid = Guidance(mission, g)
-    ap = AutopilotModel("arducopter", arducopter_params(substep_s=cfg.autopilot_substep_s),
-                        position_enu_m=spec.waypoints_m[0], velocity_enu_mps=v0)
+    # The ownship is already cruising when the encounter starts: the autopilot has been flying the cruise setpoint
+    # for longer than the setpoint pipeline's delay, so nothing it receives in the first scans makes it brake.
+    ap = AutopilotModel("arducopter", arducopter_params(substep_s=cfg.autopilot_substep_s), t0_s=-1.0,
+                        position_enu_m=spec.waypoints_m[0] - v0, velocity_enu_mps=v0)
+    ap.step(1.0, VelocitySetpoint(v0))
     model = _detection_model(cfg.clutter)
     tracker, tracker_name = _make_tracker(cfg)
     rng = np.random.default_rng(spec.seed)  # same sensing draws for every policy
@@ -525,6 +545,10 @@ def run_encounter(
     delay_ns = int(round(cfg.sensing_delay_s * 1e9))
     dt_ns = int(round(dt * 1e9))
     state = ap.state()
+    # End-to-end latency: scan -> tracker output (sensing_delay_s, on the scan grid) -> setpoint -> link
+    # (act_delay) -> the autopilot's own transport delay (its fitted delay_s) -> the vehicle moves.
+    act_delay = (cfg.actuation_delay_s if cfg.actuation_delay_s is not None
+                 else max(g.latency_s - cfg.sensing_delay_s - ap.params.delay_s, 0.0))
     n_det = 0
     for k in range(K):
         t_ns = k * dt_ns
@@ -544,11 +568,12 @@ def run_encounter(
         out = guid.step(t_ns, nav, tr, tr_t)
         cmd[k] = out.velocity_enu_mps
         reasons.append(str(out.reason))
-        state = ap.step(dt, VelocitySetpoint(out.velocity_enu_mps, out.yaw_rate_radps))
+        ap.receive(VelocitySetpoint(out.velocity_enu_mps, out.yaw_rate_radps), ap.t_s + act_delay)
+        state = ap.step(dt)
     res = _metrics(spec, own, vel, acc, cmd, reasons, mission, g, cfg)
     res.update(policy=policy, index=spec.index, tracker=tracker_name, n_detections=n_det)
     if keep_series:
-        res["series"] = dict(own_m=own, intruder_m=spec.intruder_m, cmd_mps=cmd, reasons=reasons,
+        res["series"] = dict(own_m=own, vel_mps=vel, intruder_m=spec.intruder_m, cmd_mps=cmd, reasons=reasons,
                              nominal_m=mission.dense(0.1)[1])
     return res
 
@@ -583,9 +608,16 @@ def _metrics(spec, own, vel, acc, cmd, reasons, mission, g: GuidanceConfig, cfg:
     if out_idx.size == 0:
         t_ret, returned = 0.0, True
     else:
-        first, last = out_idx[0], out_idx[-1]
-        returned = last < len(dev) - 1
-        t_ret = (last + 1 - first) * dt
+        # Time to return = the longest excursion beyond the tolerance, excursions less than return_settle_s apart
+        # counting as one (settling around the tolerance after a rejoin is part of the same return). Until session 3
+        # it was first-exit to last-exit over the whole flight, which added the on-path time between a 0.55 m clutter
+        # swerve at 11 s and the real avoidance at 46 s to the "return" (52 s for a 15 s excursion).
+        gap = int(round(cfg.return_settle_s / dt))
+        breaks = np.flatnonzero(np.diff(out_idx) > gap + 1)
+        starts = np.r_[out_idx[0], out_idx[breaks + 1]]
+        ends = np.r_[out_idx[breaks], out_idx[-1]]
+        returned = out_idx[-1] < len(dev) - 1
+        t_ret = float((ends - starts + 1).max() * dt)
     flown = float(np.sum(np.linalg.norm(np.diff(own, axis=0), axis=1)))
     # Vehicle jerk from the sampled velocity (second difference at the 10 Hz log rate), horizontal and vertical
     # together; the setpoint stream's own jerk beside it.

@@ -151,6 +151,11 @@ class PredictiveConfig(_Strict):
         "candidate)",
     )
     vertical_weight: float = Field(2.0, ge=0, description="extra weight on vertical deviation (altitude is mission)")
+    offset_weight: float = Field(
+        0.0, ge=0,
+        description="weight of the candidate's mean squared predicted offset from the mission path over the "
+        "look-ahead, per m^2 (the cross-track deviation the battery measures; 0: velocity cost only)",
+    )
     clear_hold_s: float = Field(0.5, ge=0, description="conflict-free time before handing back to the mission, s")
     response_lag_s: float = Field(
         0.25, ge=0, le=3.0,
@@ -166,6 +171,20 @@ class PredictiveConfig(_Strict):
         1.5, ge=0, le=5.0,
         description="a track that vanishes from the tracker output is still avoided (extrapolated) for this long, s",
     )
+    reflex_range_m: float = Field(
+        0.0, ge=0,
+        description="imminent-threat reflex: a tentative track is avoided on its first detection (before "
+        "tentative_min_hits) when it is this close (3-D, m; 0: no reflex). Off by default: measured on the "
+        "150-encounter battery at 8 m it gained nothing inside the envelope (9 NMACs against 8 without) and the "
+        "detection model's clutter, all within 8 m, made it swerve and re-enter avoiding during hand-backs",
+    )
+    close_memory_s: float = Field(
+        4.0, ge=0, le=10.0,
+        description="a confirmed track last seen inside close_memory_range_m is remembered this long instead of "
+        "track_memory_s: close intruders leave the VLP-16's +-15 deg field of view (2 m below at 7 m) exactly when "
+        "they matter, s",
+    )
+    close_memory_range_m: float = Field(8.0, ge=0, description="see close_memory_s, m (3-D at the last estimate)")
     cpa_handback: bool = Field(
         True,
         description="while avoiding, the conflict lasts exactly until the closest approach (along the nominal "
@@ -178,13 +197,20 @@ class PredictiveConfig(_Strict):
         1.0, description="best effort: NMAC margins above this count alike (then the cost decides; None: no cap)"
     )
     autopilot_lead_s: float = Field(
-        0.25, ge=0, le=1.0,
+        0.2, ge=0, le=1.0,
         description="while avoiding, the horizontal setpoint leads the jerk-limited command by this times its "
         "acceleration: the autopilot's own velocity shaping lags a ramp by accel/jerk (ArduCopter 2.72/5.26 = 0.52 s); "
-        "half of that keeps the vehicle's response jerk under 5 m/s^3 with the 10 Hz setpoint hold (0: plain shaped "
+        "0.2 keeps the vehicle's response jerk under 5 m/s^3 with the 10 Hz setpoint hold (0.25 reached 5.1-5.3 "
+        "m/s^3 in 1-5 % of the battery's encounters, at jerk reversals and the hand-back; 0: plain shaped "
         "setpoints), s",
     )
-    lead_fade_s: float = Field(1.0, gt=0, description="the lead is faded in and out over this time, s")
+    lead_fade_accel_mps2: float = Field(
+        0.2, gt=0,
+        description="the lead is faded in and out so that the fade adds at most this much acceleration to the "
+        "setpoint (d(gain)/dt x lead x a): at once when the command is not accelerating (an escape's onset), slowly "
+        "at full acceleration (a 1 s fade at 2.5 m/s^2 added 0.6 m/s^2 and drove the autopilot into its own "
+        "5.26 m/s^3 jerk limit, above the vehicle's 5 m/s^3), m/s^2",
+    )
     escape: bool = Field(
         False,
         description="emergency escape: bypass the guidance command shaping when no candidate keeps well clear and "

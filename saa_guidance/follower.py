@@ -59,10 +59,14 @@ class CommandShaper:
         reference so that an autopilot which itself lags a velocity ramp by about ``lead_s`` (its own
         acceleration / jerk shaping) flies the reference; the reference ``self.v`` keeps every limit.
 
-        With ``limits.max_vertical_accel_mps2`` set, the horizontal and vertical channels are shaped separately
+        With ``limits.max_vertical_accel_mps2`` set, the vertical channel gets its own lower acceleration limit
         (ArduCopter's vertical acceleration limit is far below the horizontal one: a climb command ramped at the
-        horizontal limit saturates it and the vehicle's vertical jerk spikes when the saturation ends), each within
-        its share of the 3-D limits (:meth:`VehicleLimits.channel_limits`).
+        horizontal limit saturates it and the vehicle's vertical jerk spikes when the saturation ends) and the
+        horizontal one what the 3-D limit leaves of it, ``sqrt(a^2 - a_z^2)`` with ``a_z`` the vertical acceleration
+        asked for now (the full 2.5 m/s^2 when the height is held: a fixed split would cost an escape in the
+        horizontal plane 9 % of its acceleration); the jerk limit holds on the 3-D vector. The braking (wind-down)
+        of each channel assumes only its share of the jerk (:meth:`VehicleLimits.channel_limits`), so both can
+        wind down together without overshoot.
         """
         # Limit the target first: clipping the shaped output instead would cut its acceleration (a jerk spike).
         target = clip_velocity(v_target_mps, self.limits)
@@ -70,9 +74,8 @@ class CommandShaper:
         if a_z is None:
             self.v, self.a = _shape(self.v, self.a, target, a_h, j_h, dt_s)
         else:
-            vh, ah = _shape(self.v[:2], self.a[:2], target[:2], a_h, j_h, dt_s)
-            vz, az = _shape(self.v[2:], self.a[2:], target[2:], a_z, j_z, dt_s)
-            self.v, self.a = np.r_[vh, vz], np.r_[ah, az]
+            self.v, self.a = _shape_channels(self.v, self.a, target, self.limits.max_accel_mps2,
+                                             self.limits.max_jerk_mps3, j_h, a_z, j_z, dt_s)
         if lead_s > 0.0:
             return self.v + lead_s * np.array([self.a[0], self.a[1], 0.0])
         return self.v.copy()
@@ -99,6 +102,38 @@ def _shape(v: np.ndarray, a: np.ndarray, target: np.ndarray, a_max: float, j_max
         a *= a_max / an
     # No clip of the output: the target is inside the limits and the braking-aware acceleration arrives
     # without overshoot, so a clip here would only ever cut the acceleration abruptly (a jerk spike).
+    return v + a * dt_s, a
+
+
+def _shape_channels(v: np.ndarray, a: np.ndarray, target: np.ndarray, a_max: float, j_max: float, j_h: float,
+                    a_z: float, j_z: float, dt_s: float):
+    """One step of the braking-aware filter with a vertical acceleration limit ``a_z`` and the 3-D limits ``a_max``,
+    ``j_max`` shared between the channels (see :meth:`CommandShaper.step`); ``j_h`` / ``j_z``: the jerk shares the
+    braking of each channel is planned with."""
+    dvz = float(target[2] - v[2])
+    nz = abs(dvz)
+    nz_eff = max(nz - 0.5 * abs(float(a[2])) * dt_s, 0.0)
+    az_des = float(np.copysign(min(a_z, np.sqrt(2.0 * j_z * nz_eff), nz / dt_s), dvz)) if nz > 1e-9 else 0.0
+    dvh = target[:2] - v[:2]
+    nh = float(np.hypot(dvh[0], dvh[1]))
+    if nh < 1e-9:
+        ah_des = np.zeros(2)
+    else:
+        nh_eff = max(nh - 0.5 * float(np.hypot(a[0], a[1])) * dt_s, 0.0)
+        ah_max = np.sqrt(max(a_max * a_max - az_des * az_des, 0.0))
+        ah_des = dvh / nh * min(ah_max, np.sqrt(2.0 * j_h * nh_eff), nh / dt_s)
+    a_des = np.r_[ah_des, az_des]
+    # A step towards a_des of at most j_max dt: the new acceleration is a convex combination of the present one and
+    # a_des, both inside the limits, so it is too (no clip, no jerk spike).
+    da = a_des - a
+    # The vertical jerk keeps its share j_z: the autopilot's vertical loop (jerk limit ~25 m/s^3, 0.08 s lag) passes
+    # a 5 m/s^3 vertical reversal on to the vehicle with overshoot (5.2 m/s^3 measured).
+    if abs(float(da[2])) > j_z * dt_s:
+        da = da * (j_z * dt_s / abs(float(da[2])))
+    dn = float(np.linalg.norm(da))
+    if dn > j_max * dt_s:
+        da *= j_max * dt_s / dn
+    a = a + da
     return v + a * dt_s, a
 
 

@@ -109,7 +109,8 @@ class Guidance:
         self._clock_s = 0.0
         self.last_choice = None  # the last predictive search result (for logs)
         self._hits: dict[int, tuple[int, int]] = {}  # track id -> (last detection time, detections seen)
-        self._memory: dict[int, TrackEstimate] = {}  # last estimate of each track seen (predictive track memory)
+        # last estimate of each confirmed track seen and how long it is remembered, s (predictive track memory)
+        self._memory: dict[int, tuple[TrackEstimate, float]] = {}
         self._escape = False  # this step's command bypasses the guidance-side shaping (emergency escape)
         self._lead_gain = 0.0  # share of PredictiveConfig.autopilot_lead_s applied (faded in/out while avoiding)
 
@@ -152,7 +153,7 @@ class Guidance:
         active = [tr for tr in (tracks or ()) if tr.confirmed or cfg.predictive.use_tentative_tracks]
         self._escape = False
         if cfg.policy == "predictive":
-            active = self._remember(t_ns, active)
+            active = self._remember(t_ns, active, p)
             v_target, reason = self._predictive(t_ns, dt, p, v, active)
         else:
             self.tau_s += dt
@@ -179,7 +180,9 @@ class Guidance:
             # no step): the vehicle then follows the jerk-limited reference instead of lagging it by ~0.5 s.
             pc = cfg.predictive
             goal = 1.0 if (cfg.policy == "predictive" and reason == Reason.AVOIDING) else 0.0
-            step = dt / pc.lead_fade_s
+            # The fade itself moves the setpoint by d(gain) x lead x a: bounded (PredictiveConfig.lead_fade_accel_mps2).
+            a_h_now = float(np.hypot(self.shaper.a[0], self.shaper.a[1]))
+            step = pc.lead_fade_accel_mps2 * dt / max(pc.autopilot_lead_s * a_h_now, 1e-9)
             self._lead_gain = min(goal, self._lead_gain + step) if goal > self._lead_gain else max(
                 goal, self._lead_gain - step)
             v_cmd = self.shaper.step(v_target, dt, self._lead_gain * pc.autopilot_lead_s)
@@ -188,11 +191,18 @@ class Guidance:
         return GuidanceOutput(t_ns, v_cmd, yaw_rate, reason, float(self.tau_s))
 
     # ------------------------------------------------------------------------------------------------- parts
-    def _remember(self, t_ns: int, tracks: list[TrackEstimate]) -> list[TrackEstimate]:
-        """The tracks plus confirmed ones that vanished less than ``track_memory_s`` ago (extrapolated from their last
-        estimate by the probe, whose covariance keeps growing): detection between VLP-16 beams is intermittent and a
-        track that drops out and restarts must not make the intruder disappear mid-manoeuvre."""
+    def _remember(self, t_ns: int, tracks: list[TrackEstimate], p: np.ndarray) -> list[TrackEstimate]:
+        """The tracks plus confirmed ones that vanished less than ``track_memory_s`` ago (``close_memory_s`` when last
+        seen inside ``close_memory_range_m`` of the ownship at ``p``, m), extrapolated from their last estimate by the
+        probe, whose covariance keeps growing: detection between VLP-16 beams is intermittent, a close intruder
+        leaves the vertical field of view, and a track that drops out must not make the intruder disappear
+        mid-manoeuvre. Tentative tracks count from ``tentative_min_hits`` detections, or at once inside
+        ``reflex_range_m`` (imminent-threat reflex: position only, the probe's covariance covers the velocity)."""
         pc = self.cfg.predictive
+
+        def close(tr: TrackEstimate, r_m: float) -> bool:
+            return float(np.linalg.norm(tr.position_m - p)) < r_m
+
         if pc.tentative_min_hits > 1:
             for tr in tracks:  # detections per track = distinct detection times seen in the tracker outputs
                 last, n = self._hits.get(tr.track_id, (None, 0))
@@ -200,16 +210,18 @@ class Guidance:
                     self._hits[tr.track_id] = (tr.t_last_detection_ns, n + 1)
             live = {tr.track_id for tr in tracks}
             self._hits = {i: h for i, h in self._hits.items() if i in live}
-            tracks = [tr for tr in tracks if tr.confirmed or self._hits[tr.track_id][1] >= pc.tentative_min_hits]
+            tracks = [tr for tr in tracks if tr.confirmed or self._hits[tr.track_id][1] >= pc.tentative_min_hits
+                      or close(tr, pc.reflex_range_m)]
         mem_s = pc.track_memory_s
         if mem_s <= 0.0:
             return tracks
         for tr in tracks:
             if tr.confirmed:  # a tentative track that vanishes is mostly clutter: remembering it only adds swerves
-                self._memory[tr.track_id] = tr
+                self._memory[tr.track_id] = (tr, max(mem_s, pc.close_memory_s) if close(tr, pc.close_memory_range_m)
+                                             else mem_s)
         now_ids = {tr.track_id for tr in tracks}
-        self._memory = {i: tr for i, tr in self._memory.items() if (t_ns - tr.t_ns) * 1e-9 <= mem_s}
-        return tracks + [tr for i, tr in self._memory.items() if i not in now_ids]
+        self._memory = {i: (tr, m) for i, (tr, m) in self._memory.items() if (t_ns - tr.t_ns) * 1e-9 <= m}
+        return tracks + [tr for i, (tr, _) in self._memory.items() if i not in now_ids]
 
     def _cpa_pending(self, t_ns: int, p: np.ndarray, v_own: np.ndarray, tracks: Sequence[TrackEstimate],
                      miss_m: float) -> bool:
@@ -336,7 +348,7 @@ class Guidance:
             choice = choose_velocity(
                 t_ns, p, v, clip_velocity(v_d, cfg.limits) if avoiding else v_nom, prev, tracks,
                 self._actuation_latency_s(t_ns, tracks), cfg.limits, cfg.volumes, cfg.predictive,
-                search_always=avoiding,
+                search_always=avoiding, path_ref=(p_d, v_d),
             )
             conflict = choice.nominal_conflict
         if choice is not None or not self._mode == Reason.AVOIDING:

@@ -99,13 +99,15 @@ def ownship_positions(
 ) -> np.ndarray:
     """Ownship positions (K, T, 3) m for K candidate velocities (K, 3) at probe times ``taus_s`` (T,) s.
 
-    Current velocity ``v0_mps`` until ``commit_s``, then a straight-line velocity change at ``accel_mps2`` (m/s^2;
-    with ``accel_z_mps2`` the change lasts long enough for both the horizontal and the vertical limit).
+    Current velocity ``v0_mps`` until ``commit_s``, then a straight-line velocity change at ``accel_mps2`` (m/s^2, one
+    value or one per candidate; with ``accel_z_mps2`` the change lasts long enough for both the horizontal and the
+    vertical limit).
     """
     p0 = np.asarray(p0_m, dtype=np.float64)
     v0 = np.asarray(v0_mps, dtype=np.float64)
     vc = np.atleast_2d(np.asarray(v_cand_mps, dtype=np.float64))
     dv = vc - v0  # (K, 3)
+    accel_mps2 = np.broadcast_to(np.asarray(accel_mps2, dtype=np.float64), dv.shape[:1])  # one per candidate
     if accel_z_mps2 is None:
         t_ramp = np.linalg.norm(dv, axis=1) / accel_mps2  # (K,)
     else:
@@ -273,14 +275,22 @@ def choose_velocity(
     volumes: AvoidanceVolumes,
     cfg: PredictiveConfig,
     search_always: bool = False,
+    path_ref: tuple | None = None,
 ) -> AvoidanceChoice:
     """Least-deviating conflict-free velocity (m/s) for the ownship at ``p_m`` (m) moving at ``v_mps`` (m/s).
 
     v_nom_mps: the mission's velocity target; v_cmd_prev_mps: the last command (jerk proxy); latency_s: sensing to
     actuation (s). The nominal is returned untouched when it is conflict-free, unless ``search_always``.
+    path_ref: (a point on the mission path (m), the path's velocity there (m/s)); with ``cfg.offset_weight`` > 0 the
+    cost also counts each candidate's mean squared predicted offset from that path line (m^2) over the look-ahead,
+    the cross-track deviation itself: a velocity cost alone ranks "run alongside the intruder at 1 m/s for 10 s"
+    below "slow down for 3 s".
     """
     taus = np.arange(0.0, cfg.lookahead_s + 1e-9, cfg.probe_dt_s)
     a_h, j_h, a_z, _ = limits.channel_limits()
+    # The probe plans with the split horizontal share a_h although the shaper gives the horizontal channel the whole
+    # 3-D acceleration while the height is held: the margin goes to the unmodelled wind-down and autopilot lag
+    # (planning with the full 2.5 m/s^2 let a hovering intruder into well clear by 0.1 m on the hand-built test).
     commit = latency_s + 0.5 * a_h / j_h
     after = taus >= commit - 1e-9  # before the command acts nothing can change
     v_nom = np.asarray(v_nom_mps, dtype=np.float64)
@@ -310,6 +320,15 @@ def choose_velocity(
     own = ownship_positions(p_m, v_mps, cand, taus, commit, a_h, a_z)
     dh, dv, sh, sv = _separations(own[:, after], tracks, t_ns, taus[after], cfg)
     cost = candidate_cost(cand, v_nom, v_cmd_prev_mps, cfg)
+    if path_ref is not None and cfg.offset_weight > 0.0:
+        q0 = np.asarray(path_ref[0], dtype=np.float64)
+        vd = np.asarray(path_ref[1], dtype=np.float64)
+        n = float(np.linalg.norm(vd))
+        d = own - q0  # (K, T, 3) from the path point; the offset is the part across the path direction
+        if n > 1e-6:
+            u3 = vd / n
+            d = d - (d @ u3)[..., None] * u3
+        cost = cost + cfg.offset_weight * np.mean(np.sum(d**2, axis=2), axis=1)
     worst = relative_worst(_margin(dh, dv, sh, sv, *wc), now)
     ok = worst >= 0.0
     if np.any(ok):

@@ -71,7 +71,9 @@ def test_feasibility_follows_the_kinematic_definition():
 
 
 def test_closed_loop_head_on_at_low_closing_speed_predictive_keeps_well_clear_unequipped_collides():
-    spec = _head_on(1.0, 0.3)
+    # 14 s after the CPA: with the full 0.5 s sensing-to-actuation latency simulated (session 3) the 6 m
+    # avoidance and its hand-back take longer than the 10 s this test used to allow
+    spec = _head_on(1.0, 0.3, after=14.0)
     cfg = EncounterConfig()
     res = {p: run_encounter(spec, p, cfg) for p in ("none", "predictive")}
     assert res["none"]["contact"] and res["none"]["nmac"]
@@ -183,6 +185,15 @@ def test_saa_eval_command_writes_metrics_report_and_plots(tmp_path):
               "feasibility_envelope.png"):
         assert (out / f).is_file(), f
     assert len((out / "encounters.csv").read_text().strip().splitlines()) == 1 + 3 * len(POLICIES)
+    # --only reruns one encounter of the same draw: the same index and the same result as in the full battery
+    one = tmp_path / "one"
+    res = CliRunner().invoke(app, ["saa-eval", "--encounters", "3", "--seed", "4", "--out", str(one), "--workers", "1",
+                                   "--examples", "0", "--only", "1"])
+    assert res.exit_code == 0, res.output
+    lines = (one / "encounters.csv").read_text().strip().splitlines()
+    assert len(lines) == 1 + len(POLICIES) and all(line.startswith("1,") for line in lines[1:])
+    full = [line for line in (out / "encounters.csv").read_text().strip().splitlines() if line.startswith("1,")]
+    assert lines[1:] == full
 
 
 def test_saa_eval_rejects_a_bad_config_before_flying(tmp_path):
@@ -196,4 +207,54 @@ def test_saa_eval_rejects_a_bad_config_before_flying(tmp_path):
     cfg.write_text("guidanse: {}\n")
     res = CliRunner().invoke(app, ["saa-eval", "--encounters", "2", "--out", str(tmp_path / "o"), "--config", str(cfg)])
     assert isinstance(res.exception, ConfigError) and "unknown section(s) ['guidanse']" in str(res.exception)
+    res = CliRunner().invoke(app, ["saa-eval", "--encounters", "2", "--out", str(tmp_path / "o"), "--only", "0,5"])
+    assert isinstance(res.exception, ConfigError) and "--only: indices must be in 0..1, got '0,5'" in str(res.exception)
     assert not (tmp_path / "o").exists()
+
+
+def test_the_simulated_sensing_to_actuation_latency_is_the_guidance_latency():
+    # An intruder pops up 6 m ahead at t0 (before that it is far outside the sensor's range): the predictive
+    # ownship's motion first differs from the unequipped one's 0.5 s (GuidanceConfig.latency_s) after the scan that
+    # sees it, not earlier: scan -> tracker output 0.2 s -> setpoint -> link 0.25 s -> autopilot delay 0.05 s.
+    cfg = EncounterConfig(clutter=False)
+    v_own, t0 = 1.0, 3.0
+    t = np.arange(121) * 0.1
+    own_nom = np.c_[v_own * t, np.zeros_like(t), np.full_like(t, 10.0)]
+    intruder = own_nom + np.array([6.0, 0.3, 0.0]) - (t - t0)[:, None] * np.array([1.0, 0.0, 0.0])
+    intruder[t < t0 - 1e-9] = own_nom[t < t0 - 1e-9] + np.array([0.0, 300.0, 0.0])
+    wp = np.array([[0, 0, 10.0], [40.0, 0, 10.0]])
+    spec = EncounterSpec(index=0, kind="head_on", target="phantom4", seed=1, own_speed_mps=v_own, waypoints_m=wp,
+                         intruder_m=intruder, t_cpa_s=t0 + 3.0, closing_speed_nominal_mps=2.0)
+    runs = {p: run_encounter(spec, p, cfg, keep_series=True)["series"] for p in ("none", "predictive")}
+    diff = np.linalg.norm(runs["predictive"]["own_m"] - runs["none"]["own_m"], axis=1)
+    k = int(np.argmax(diff > 1e-9))
+    assert diff.max() > 0.1  # it did react
+    lat = GuidanceConfig().latency_s
+    assert t[k] > t0 + lat - 1e-9  # never before the latency has passed ...
+    assert t[k] <= t0 + lat + 0.1 + 0.3 + 1e-9  # ... and within one step (and a missed scan or two) after it
+    cmd_diff = np.linalg.norm(runs["predictive"]["cmd_mps"] - runs["none"]["cmd_mps"], axis=1)
+    assert t[int(np.argmax(cmd_diff > 1e-9))] >= t0 + EncounterConfig().sensing_delay_s - 1e-9
+
+
+def test_return_time_is_the_longest_excursion_not_first_to_last_exit():
+    # A 0.6 m blip at 1-1.5 s, back on the path for 8 s, then a 5 s avoidance: the time to return is 5 s (the longest
+    # excursion), not the 14 s from the blip to the end of the avoidance; a re-exit within return_settle_s of a
+    # rejoin belongs to the same return.
+    from eval.encounters import _metrics
+    from saa_guidance.spline import CubicSplineTrajectory
+
+    cfg = EncounterConfig()
+    t = np.arange(251) * 0.1
+    own = np.c_[t * 1.0, np.zeros_like(t), np.full_like(t, 10.0)]
+    own[(t >= 1.0) & (t < 1.5), 1] = 0.6
+    own[(t >= 10.0) & (t < 15.0), 1] = 3.0
+    spec = _head_on(1.0, 0.3)
+    spec.intruder_m = own + np.array([0.0, 50.0, 0.0])
+    mission = CubicSplineTrajectory.from_waypoints(np.array([[0, 0, 10.0], [30.0, 0, 10.0]]), 1.0,
+                                                   start_velocity_mps=np.array([1.0, 0, 0]))
+    z = np.zeros_like(own)
+    m = _metrics(spec, own, z, z, z, ["following"] * len(t), mission, GuidanceConfig(), cfg)
+    assert m["return_time_s"] == pytest.approx(5.0, abs=1e-9) and m["returned"]
+    own[(t >= 15.5) & (t < 16.0), 1] = 0.7  # settling: 0.5 s back on the path, out again for 0.5 s
+    m = _metrics(spec, own, z, z, z, ["following"] * len(t), mission, GuidanceConfig(), cfg)
+    assert m["return_time_s"] == pytest.approx(6.0, abs=1e-9)

@@ -136,7 +136,7 @@ def _straight_guidance(pred: dict):
 
 
 def test_a_single_scan_tentative_track_is_ignored_until_its_second_detection():
-    g = _straight_guidance({"tentative_min_hits": 2})
+    g = _straight_guidance({"tentative_min_hits": 2, "reflex_range_m": 0.0})
     p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
     first = _track([5.0, 0.0, 10.0], [0, 0, 0], 0, status="tentative")
     out = g.step(0, NavState(0, p, v), [first], 0)
@@ -147,6 +147,30 @@ def test_a_single_scan_tentative_track_is_ignored_until_its_second_detection():
     # tentative_min_hits 1: avoided on the first detection
     g1 = _straight_guidance({"tentative_min_hits": 1})
     assert g1.step(0, NavState(0, p, v), [first], 0).reason == Reason.AVOIDING
+
+
+def test_the_reflex_escapes_a_close_unconfirmed_detection_at_once_but_not_a_far_one():
+    # Imminent threat: a single detection 5 m ahead (tentative, velocity unknown) is avoided on the scan that sees
+    # it; the same single detection at 9 m (outside reflex_range_m) waits for its second detection.
+    p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
+    close = _track([5.0, 0.0, 10.0], [0, 0, 0], 0, status="tentative", sigma_v=2.0)
+    far = _track([9.0, 0.0, 10.0], [0, 0, 0], 0, status="tentative", sigma_v=2.0)
+    g = _straight_guidance({"tentative_min_hits": 2, "reflex_range_m": 8.0})
+    out = g.step(0, NavState(0, p, v), [close], 0)
+    assert out.reason == Reason.AVOIDING
+    # it moves away from the detection: the command slows the approach or turns off the line at once
+    assert out.velocity_enu_mps[0] < 2.0 - 1e-6 or abs(out.velocity_enu_mps[1]) > 1e-6
+    g2 = _straight_guidance({"tentative_min_hits": 2, "reflex_range_m": 8.0})
+    assert g2.step(0, NavState(0, p, v), [far], 0).reason == Reason.FOLLOWING
+    # flown on (perfect velocity tracking), the reflex keeps the detection outside NMAC although it never confirms
+    g3 = _straight_guidance({"tentative_min_hits": 2, "reflex_range_m": 8.0})
+    q = np.array([5.0, 0.0, 10.0])
+    for k in range(30):
+        t = k * S // 10
+        out = g3.step(t, NavState(t, p, v), [_track(q, [0, 0, 0], t, status="tentative", sigma_v=2.0)], t)
+        v = out.velocity_enu_mps
+        p = p + v * 0.1
+        assert np.hypot(*(q - p)[:2]) > 2.0
 
 
 def test_a_confirmed_track_that_drops_out_is_still_avoided_within_the_track_memory():
@@ -262,3 +286,26 @@ def test_the_lead_makes_the_autopilot_fly_the_shaped_reference_sooner_within_the
         assert jerk.max() <= lim.max_jerk_mps3
         out[lead] = ys
     assert out[0.25][9] < 1.5 * out[0.0][9] < 0.0  # 1 s in: half as far again out to the right with the lead
+
+
+def test_the_shaper_gives_a_level_escape_the_whole_acceleration_and_shares_it_with_a_climb():
+    # No fixed per-channel split: held height -> the horizontal channel reaches the full 2.5 m/s^2 (a fixed split
+    # gave it sqrt(2.5^2 - 1^2) = 2.29); climbing at the same time -> the 3-D norm stays within 2.5 m/s^2 and 5 m/s^3.
+    from saa_guidance.config import VehicleLimits
+    from saa_guidance.follower import CommandShaper
+
+    lim = VehicleLimits(max_vertical_accel_mps2=1.0)
+    for target, climbs in (([-3.0, 0.0, 0.0], False), ([-3.0, 0.0, 1.5], True)):
+        sh = CommandShaper(lim)
+        sh.reset([2.0, 0.0, 0.0])
+        vs = np.array([sh.step(np.array(target), 0.1) for _ in range(50)])
+        a = np.diff(np.vstack([[2.0, 0, 0], vs]), axis=0) / 0.1
+        j = np.diff(a, axis=0) / 0.1
+        assert np.linalg.norm(a, axis=1).max() <= 2.5 + 1e-9
+        assert np.linalg.norm(j, axis=1).max() <= 5.0 + 1e-6
+        assert np.abs(a[:, 2]).max() <= 1.0 + 1e-9
+        np.testing.assert_allclose(vs[-1], target, atol=1e-6)
+        if climbs:
+            assert np.abs(a[:, 2]).max() > 0.99
+        else:
+            assert np.linalg.norm(a[:, :2], axis=1).max() > 2.49
