@@ -69,20 +69,31 @@ SHARED_IMU = "KittiEquivBiasedImu.txt"
 SHARED_GPS = "KittiGps_converted.txt"
 SHARED_IMU_METADATA = "KittiEquivBiasedImu_metadata.txt"
 SCAN_PERIOD_S = 0.1
+KITTI_ACCEL_BIAS_WALK_FLOOR = 0.01  # m/s^2/sqrt(s); see kitti_imu_noise
 
 
-def kitti_imu_noise(meta: dict[str, float]):
+def kitti_imu_noise(meta: dict[str, float], bias_walk_floor: bool = True):
     """:class:`hw.rig.ImuNoise` from :func:`read_imu_metadata` (same continuous-time convention as GTSAM's example).
     The metadata has no turn-on bias sigma: 5 mm/s^2 and 0.05 mrad/s are assumed (x10 for an in-motion start). Larger
     ones (0.05 m/s^2) put the bias prior 1e8 below the random walk's information and GTSAM's Cholesky then fails
-    ("indeterminate linear system near b0") on every start."""
+    ("indeterminate linear system near b0") on every start.
+
+    The accelerometer bias walk is at least ``KITTI_ACCEL_BIAS_WALK_FLOOR``: the "equivalent biased IMU" is the OXTS
+    unit's output, which carries its mounting misalignment (0.15 deg measured against the refined truth: 0.026 m/s^2
+    of apparent bias from gravity alone, changing with the car's attitude and acceleration). The metadata's
+    1.67e-4 m/s^2/sqrt(s) lets the bias move 0.01 m/s^2 in an hour, so a smoother cannot follow it and explains it as
+    1-1.7 deg of tilt instead, while reporting 0.04 deg (KITTI replay, 150 s: fused ATE 5.8 m with the metadata's
+    walk, 0.93 m with the floor, KISS-ICP alone 3.5 m). ``bias_walk_floor=False``: the metadata's values as they
+    are (the KITTI replay's truth refinement keeps using those, so its truth does not depend on this choice)."""
     from hw.rig import ImuNoise
 
     try:
         return ImuNoise(
             accel_noise_density=meta["AccelerometerSigma"],
             gyro_noise_density=meta["GyroscopeSigma"],
-            accel_bias_random_walk=meta["AccelerometerBiasSigma"],
+            accel_bias_random_walk=max(
+                meta["AccelerometerBiasSigma"], KITTI_ACCEL_BIAS_WALK_FLOOR if bias_walk_floor else 0.0
+            ),
             gyro_bias_random_walk=meta["GyroscopeBiasSigma"],
             accel_bias_sigma=0.005,
             gyro_bias_sigma=5e-5,
@@ -319,6 +330,7 @@ class KittiRecording(Recording):
         self.T_body_lidar = np.eye(4)
         self.T_lidar_cam0 = np.eye(4)
         self.imu_noise = None  # hw.rig.ImuNoise of the IMU when the folder says (shared layout's metadata)
+        self.imu_metadata = None  # that metadata as read (see read_imu_metadata)
         # Loaded streams: name -> (kind, count, factory of an iterator of records)
         self._streams: dict[str, tuple[str, int, object]] = {}
         {"shared": self._open_shared, "odometry": self._open_odometry, "raw": self._open_raw}[layout]()
@@ -399,6 +411,7 @@ class KittiRecording(Recording):
         meta = read_imu_metadata(p)
         if meta is not None:
             self.imu_noise = kitti_imu_noise(meta)
+            self.imu_metadata = meta
         imu = _loadtxt(p / SHARED_IMU, "IMU", skiprows=1)
         if imu.shape[1] != 8:
             raise ReaderError(f"{p / SHARED_IMU}: expected 8 columns (time dt ax ay az wx wy wz), got {imu.shape[1]}")

@@ -263,3 +263,17 @@ def test_missing_and_bad_files_name_the_file(tmp_path):
         open_recording(d)
     with pytest.raises(ReaderError, match="neither a ROS 2 bag"):
         open_recording(tmp_path / "k" / "velodyne_first10")
+
+
+def test_kitti_imu_model_floors_the_accelerometer_bias_walk_for_the_localizer():
+    """The localizer's model of KITTI's OXTS output lets the bias follow its mounting misalignment; the replay's
+    truth refinement keeps the dataset's own values."""
+    from hw.kitti import KITTI_ACCEL_BIAS_WALK_FLOOR, kitti_imu_noise
+
+    meta = {"AccelerometerSigma": 0.01, "GyroscopeSigma": 1.75e-4, "AccelerometerBiasSigma": 1.67e-4,
+            "GyroscopeBiasSigma": 2.91e-6, "AverageDeltaT": 0.0100395}
+    nav = kitti_imu_noise(meta)
+    raw = kitti_imu_noise(meta, bias_walk_floor=False)
+    assert nav.accel_bias_random_walk == KITTI_ACCEL_BIAS_WALK_FLOOR > raw.accel_bias_random_walk == 1.67e-4
+    assert nav.gyro_bias_random_walk == raw.gyro_bias_random_walk == 2.91e-6
+    assert kitti_imu_noise({**meta, "AccelerometerBiasSigma": 0.05}).accel_bias_random_walk == 0.05  # a floor only

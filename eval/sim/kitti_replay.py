@@ -357,9 +357,12 @@ def plan_kitti_replay(kitti_dir: str | Path, cfg: KittiReplayConfig | None = Non
     )
     truth_interp = None
     if cfg.refine_truth:
+        # The refinement models the sensor exactly as the dataset describes it (no localizer-side bias-walk floor).
+        from hw.kitti import kitti_imu_noise
         from hw.rig import ImuNoise, RigConfig
 
-        noise = rec.imu_noise if rec.imu_noise is not None else ImuNoise()
+        meta = getattr(rec, "imu_metadata", None)
+        noise = kitti_imu_noise(meta, bias_walk_floor=False) if meta else ImuNoise()
         ts_r, T_r, dense_t, dense_T, k0 = refine_truth_with_imu(
             ts, T, ti, acc, gyr, noise, RigConfig().gravity_mps2, cfg.truth_sigma_m, math.radians(cfg.truth_sigma_deg)
         )
