@@ -387,6 +387,11 @@ class VnBinaryParser:
                 self._resync("packet too long")
                 continue
             if len(buf) < total:
+                if self._valid_frame_inside(buf):
+                    # A damaged header claims more bytes than the stream has, yet a whole packet with a good CRC
+                    # follows: waiting would hold every later packet hostage (at the end of a file: lose them all).
+                    self._resync("header length overruns a later valid packet")
+                    continue
                 return out
             if crc16(memoryview(buf)[1:total]) != 0:
                 self.crc_errors += 1
@@ -404,6 +409,35 @@ class VnBinaryParser:
             out.append(VnPacket(fields, gbyte, tuple(masks), self._offset))
             self.packets += 1
             self._drop(total)
+
+    @staticmethod
+    def _frame_total(buf, j: int) -> int | None:
+        """Total length of a frame whose sync byte is at ``buf[j]`` if its header is plausible and whole, else None."""
+        if len(buf) < j + 2:
+            return None
+        gbyte = buf[j + 1]
+        if gbyte == 0 or gbyte & 0x80:
+            return None
+        groups = [g for g in range(7) if gbyte >> g & 1]
+        hdr = 2 + 2 * len(groups)
+        if len(buf) < j + hdr:
+            return None
+        masks = [buf[j + 2 + 2 * k] | (buf[j + 3 + 2 * k] << 8) for k in range(len(groups))]
+        plen = _payload_length(groups, masks, buf, j + hdr)
+        if plen is None or plen < 0:
+            return None
+        return hdr + plen + 2
+
+    def _valid_frame_inside(self, buf) -> bool:
+        """A complete frame with a good CRC starts after ``buf[0]`` within the bytes already held (a later sync)."""
+        j = buf.find(SYNC, 1)
+        while j > 0:
+            total = self._frame_total(buf, j)
+            if total is not None and j + total <= len(buf) and total <= self.MAX_PACKET:
+                if crc16(memoryview(buf)[j + 1 : j + total]) == 0:
+                    return True
+            j = buf.find(SYNC, j + 1)
+        return False
 
     def _resync(self, why: str | None) -> None:
         if why:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import struct
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -240,3 +241,15 @@ def test_ascii_random(text, numbers, kind):
         except DecodeError:
             continue
         assert all(np.isfinite(v) for v in m.values.values())
+
+
+@pytest.mark.parametrize("step", [1, 7, 10_000])
+def test_vn_damaged_length_does_not_hold_later_packets_hostage(step):
+    """Found by the fuzzer: one damaged mask byte made the first header claim more bytes than the stream had, and the
+    parser waited for them, so none of the four good packets after it came out."""
+    data = bytearray(VN)
+    data[7] = 96
+    p = VnBinaryParser()
+    pkts = [q for s in range(0, len(data), step) for q in p.feed(bytes(data[s : s + step]))]
+    assert len(pkts) == 4
+    assert any("header length overruns a later valid packet" in e for e in p.errors)
