@@ -365,24 +365,16 @@ class VnBinaryParser:
             if i:
                 self.bytes_skipped += i
                 self._drop(i)
-            if len(buf) < 2:
+            status, groups, masks, hdr, total = self._header(buf, 0)
+            if status == "short":
                 return out
-            gbyte = buf[1]
-            if gbyte == 0 or gbyte & 0x80:  # no group, or a group extension byte (groups 8+: not supported)
-                self._resync(f"impossible group byte 0x{gbyte:02x}")
+            if status == "bad group":
+                self._resync(f"impossible group byte 0x{buf[1]:02x}")
                 continue
-            groups = [g for g in range(7) if gbyte >> g & 1]
-            hdr = 2 + 2 * len(groups)
-            if len(buf) < hdr:
-                return out
-            masks = [buf[2 + 2 * k] | (buf[3 + 2 * k] << 8) for k in range(len(groups))]
-            plen = _payload_length(groups, masks, buf, hdr)
-            if plen is None:
+            if status == "bad mask":
                 self._resync("unsupported field mask")
                 continue
-            if plen == -1:
-                return out
-            total = hdr + plen + 2
+            gbyte = buf[1]
             if total > self.MAX_PACKET:
                 self._resync("packet too long")
                 continue
@@ -411,29 +403,33 @@ class VnBinaryParser:
             self._drop(total)
 
     @staticmethod
-    def _frame_total(buf, j: int) -> int | None:
-        """Total length of a frame whose sync byte is at ``buf[j]`` if its header is plausible and whole, else None."""
+    def _header(buf, j: int) -> tuple[str, list[int], list[int], int, int]:
+        """Parse the header of a frame whose sync byte is ``buf[j]``: (status, groups, masks, header length, total
+        frame length). status: "ok", "short" (more bytes needed), "bad group" (no group, or a group extension byte:
+        groups 8+ are not supported) or "bad mask" (a field this decoder cannot size)."""
         if len(buf) < j + 2:
-            return None
+            return "short", [], [], 0, 0
         gbyte = buf[j + 1]
         if gbyte == 0 or gbyte & 0x80:
-            return None
+            return "bad group", [], [], 0, 0
         groups = [g for g in range(7) if gbyte >> g & 1]
         hdr = 2 + 2 * len(groups)
         if len(buf) < j + hdr:
-            return None
+            return "short", groups, [], hdr, 0
         masks = [buf[j + 2 + 2 * k] | (buf[j + 3 + 2 * k] << 8) for k in range(len(groups))]
         plen = _payload_length(groups, masks, buf, j + hdr)
-        if plen is None or plen < 0:
-            return None
-        return hdr + plen + 2
+        if plen is None:
+            return "bad mask", groups, masks, hdr, 0
+        if plen == -1:
+            return "short", groups, masks, hdr, 0
+        return "ok", groups, masks, hdr, hdr + plen + 2
 
     def _valid_frame_inside(self, buf) -> bool:
         """A complete frame with a good CRC starts after ``buf[0]`` within the bytes already held (a later sync)."""
         j = buf.find(SYNC, 1)
         while j > 0:
-            total = self._frame_total(buf, j)
-            if total is not None and j + total <= len(buf) and total <= self.MAX_PACKET:
+            status, _, _, _, total = self._header(buf, j)
+            if status == "ok" and j + total <= len(buf) and total <= self.MAX_PACKET:
                 if crc16(memoryview(buf)[j + 1 : j + total]) == 0:
                     return True
             j = buf.find(SYNC, j + 1)
