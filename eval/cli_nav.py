@@ -13,19 +13,24 @@ import typer
 from eval.cli_bench import bench_app
 
 
+def _load_nav_config(config: Path | None):
+    """NavConfig from an optional YAML file (defaults: the thesis rig)."""
+    import yaml
+
+    from saa_nav import NavConfig
+
+    if config is None:
+        return NavConfig()
+    with open(config) as fh:
+        return NavConfig.from_yaml_dict(yaml.safe_load(fh))
+
+
 def _nav_config(config: Path | None, rec):
     """NavConfig from an optional YAML file, with the recording's own LIDAR mounting when it carries one (KITTI's
     calibration, a simulated bag's ``/saa/rig``), exactly as ``saa eval-traj`` does."""
-    import yaml
-
     from eval.eval_traj import _nav_config_for
-    from saa_nav import NavConfig
 
-    cfg = NavConfig()
-    if config is not None:
-        with open(config) as fh:
-            cfg = NavConfig.from_yaml_dict(yaml.safe_load(fh))
-    return _nav_config_for(rec, cfg)
+    return _nav_config_for(rec, _load_nav_config(config))
 
 
 def _write_tum(path: Path, states) -> None:
@@ -216,20 +221,15 @@ def bench_nav(
 
 def _memory_run(console, config: Path | None, minutes: float, seed: int) -> None:
     """Resident-memory growth of the fused localizer over one continuous simulated flight (thesis rig, city)."""
-    import yaml
     from tqdm import tqdm
 
     from eval.sim.config import FlightConfig
     from eval.sim.flight import plan_flight, simulate_flight
     from hw.records import LidarScan, PoseStamped
-    from saa_nav import Localizer, NavConfig
+    from saa_nav import Localizer
 
     sim = FlightConfig(seed=seed, duration_s=minutes * 60.0, intruder=False)
-    cfg = NavConfig()
-    if config is not None:
-        with open(config) as fh:
-            cfg = NavConfig.from_yaml_dict(yaml.safe_load(fh))
-    cfg = cfg.with_extrinsics(T_body_lidar=sim.rig.T_body_lidar)
+    cfg = _load_nav_config(config).with_extrinsics(T_body_lidar=sim.rig.T_body_lidar)
     loc = Localizer(cfg, "fused")
     warm_s = min(60.0, 0.1 * sim.duration_s)  # imports, map and smoother window filled
     rss0 = None
