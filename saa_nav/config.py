@@ -8,6 +8,7 @@ simulator read them from). Recordings with their own calibration (KITTI) overrid
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -90,6 +91,12 @@ class LidarNoiseConfig(_Strict):
     degeneracy_ratio: float = Field(0.05, gt=0, lt=1, description="eigenvalue relative to a full box")
     degenerate_sigma_m: float = Field(100.0, gt=0, description="sigma of a degenerate direction (scaled units)")
     feature_voxel_m: float = Field(2.0, gt=0, description="voxel of the planar features used for the quality")
+    feature_levels: int = Field(
+        3,
+        ge=1,
+        description="voxel sizes feature_voxel_m * 2**k (k < feature_levels) tried in turn while there are too few "
+        "planar matches (far facades: no fine voxel spans two beams)",
+    )
     min_matches: int = Field(30, gt=0, description="fewer planar matches than this: no LIDAR factor")
     gate_chi2: float = Field(40.0, gt=0, description="Mahalanobis^2 (6 dof) of ICP vs IMU prediction to accept")
     # Extra variance on roll and pitch (body x, y rotations) of the LIDAR factor: the map's tilt drifts slowly
@@ -109,6 +116,12 @@ class SmootherConfig(_Strict):
     relinearize_threshold: float = Field(0.1, gt=0)
     relinearize_skip: int = Field(1, gt=0)
     max_keyframe_interval_s: float = Field(0.5, gt=0, description="IMU-only states are added this often without LIDAR")
+    factorization: Literal["QR", "CHOLESKY"] = Field(
+        "QR",
+        description="ISAM2's elimination. Cholesky squares the condition number: the bias random walk over one scan "
+        "(information ~1e11) beside a re-initialisation's loose pose prior (~1e1) made it report an indeterminate "
+        "system on a well-posed graph, and every restart failed again (a re-initialisation cascade)",
+    )
 
 
 class InitConfig(_Strict):

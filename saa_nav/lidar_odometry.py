@@ -90,10 +90,16 @@ class PlaneFeatures:
         return int(self.keys.shape[0])
 
 
-def plane_features(points_world: np.ndarray, voxel_m: float, min_points: int = 5) -> PlaneFeatures:
+def plane_features(
+    points_world: np.ndarray, voxel_m: float, min_points: int = 5, min_spread: float = 0.0
+) -> PlaneFeatures:
     """Fit a plane in every voxel of ``voxel_m`` holding at least ``min_points`` points; keep the flat ones.
 
-    A voxel is flat when its smallest covariance eigenvalue is below (0.1 voxel)^2 and below 10 % of the middle one.
+    A voxel is flat when its smallest covariance eigenvalue is below (0.1 voxel)^2 and below 10 % of the middle one,
+    and (``min_spread`` > 0) the middle one is above (min_spread voxel)^2, i.e. the points span two dimensions. One
+    beam line in a voxel is a thin tube whose "normal" is set by the range noise: along the ray, so it comes out
+    right for ground seen at a grazing angle but vertical for a facade seen head-on, a confident constraint on a
+    direction the scan does not observe.
     Vectorised: one sort, bincount sums and a batched 3x3 ``eigh``.
     """
     empty = PlaneFeatures(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), voxel_m)
@@ -113,8 +119,38 @@ def plane_features(points_world: np.ndarray, voxel_m: float, min_points: int = 5
     if not np.any(good):
         return empty
     evals, evecs = np.linalg.eigh(cov[good])
-    flat = (evals[:, 0] < (0.1 * voxel_m) ** 2) & (evals[:, 0] < 0.1 * evals[:, 1])
+    flat = (
+        (evals[:, 0] < (0.1 * voxel_m) ** 2)
+        & (evals[:, 0] < 0.1 * evals[:, 1])
+        & (evals[:, 1] > (min_spread * voxel_m) ** 2)
+    )
     return PlaneFeatures(uniq[good][flat], mean[good][flat], evecs[flat][:, :, 0], voxel_m)
+
+
+class PlaneReference:
+    """The reference scan's points (world) with :func:`plane_features` per voxel size, computed when first asked.
+
+    Level ``k`` uses ``voxel_m * 2**k``. Far from everything (a drone at 15 m over an open area sees facades at
+    40-100 m, where the VLP-16's 2 deg beam spacing is 1.4-3.5 m) no 2 m voxel holds two beams, so no plane
+    can be fitted there; a coarser voxel spans two or more beams and finds the facades' planes again. The coarse
+    levels, used only there, require two-dimensional support (``min_spread``; see :func:`plane_features`): at that
+    range most single-beam voxels are facades seen head-on, whose tube "normal" would be vertical.
+    """
+
+    MIN_SPREAD = 0.05  # of the voxel: the points' second spread must exceed 5 cm in a 1 m voxel
+
+    def __init__(self, points_world: np.ndarray, voxel_m: float, levels: int = 1) -> None:
+        self.points_world = np.asarray(points_world, dtype=np.float64)
+        self.voxel_m = float(voxel_m)
+        self.levels = max(1, int(levels))
+        self._cache: dict[int, PlaneFeatures] = {}
+
+    def features(self, level: int = 0) -> PlaneFeatures:
+        """Planar features at ``voxel_m * 2**level``."""
+        if level not in self._cache:
+            spread = self.MIN_SPREAD if level > 0 else 0.0
+            self._cache[level] = plane_features(self.points_world, self.voxel_m * 2**level, min_spread=spread)
+        return self._cache[level]
 
 
 @dataclass(frozen=True)
@@ -146,42 +182,53 @@ def registration_quality(
     source_lidar: np.ndarray,
     T_world_lidar: np.ndarray,
     T_body_lidar: np.ndarray,
-    reference: PlaneFeatures,
+    reference: PlaneFeatures | PlaneReference,
     noise: LidarNoiseConfig,
 ) -> RegistrationQuality:
     """Residual and normal-matrix degeneracy of a registered scan, and the resulting factor covariance.
 
     source_lidar: (N, 3) KISS-ICP's voxel-downsampled, deskewed source points in the LIDAR frame (m).
-    T_world_lidar: the registered LIDAR pose; reference: planar features of the previous registered scan (world).
+    T_world_lidar: the registered LIDAR pose; reference: planar features of the previous registered scan (world),
+    or a :class:`PlaneReference`, whose coarser levels are tried in turn while there are too few planar matches.
     For a match of body point ``q`` with world plane ``(n_w, c)`` the residual is ``r = n_w . (T_world_body q - c)``
     and its Jacobian with respect to a right perturbation ``xi = [omega, v]`` of ``T_world_body`` is
     ``[(q x n_b)^T, n_b^T]`` with ``n_b = R_world_body^T n_w``.
     """
     nan6 = np.full(6, np.nan)
     none = RegistrationQuality(0, float("nan"), nan6, np.full((6, 6), np.nan), np.zeros(6, bool), None)
-    if source_lidar.shape[0] == 0 or reference.size == 0:
+    if source_lidar.shape[0] == 0:
         return none
-    p_world = source_lidar @ T_world_lidar[:3, :3].T + T_world_lidar[:3, 3]
-    keys = _voxel_keys(p_world, reference.voxel_m)
-    pos = np.searchsorted(reference.keys, keys)
-    pos = np.minimum(pos, reference.size - 1)
-    hit = reference.keys[pos] == keys
-    if np.count_nonzero(hit) < noise.min_matches:
-        return RegistrationQuality(
-            int(np.count_nonzero(hit)), float("nan"), nan6, none.eigenvectors, none.degenerate, None
-        )
-    n_w = reference.normals[pos[hit]]
-    r = np.einsum("ij,ij->i", n_w, p_world[hit] - reference.centroids[pos[hit]])
-    inlier = np.abs(r) < 3.0 * noise.residual_ref_m
-    n_in = int(np.count_nonzero(inlier))
+    # lazily: the coarse levels are only computed where the fine one has too few matches
+    levels = (
+        (reference.features(k) for k in range(reference.levels))
+        if isinstance(reference, PlaneReference)
+        else iter([reference])
+    )
+    p_all = source_lidar @ T_world_lidar[:3, :3].T + T_world_lidar[:3, 3]
+    # The finest level that gives enough matches is used alone: mixing levels weighed 8 m patches (0.3 m residual
+    # gate) like 2 m ones and cost accuracy on a city flight (ATE 0.47 -> 0.76 m over 40 s).
+    n_in = 0
+    for f in levels:
+        if f.size == 0:
+            continue
+        keys = _voxel_keys(p_all, f.voxel_m)
+        pos = np.minimum(np.searchsorted(f.keys, keys), f.size - 1)
+        hit = f.keys[pos] == keys
+        n_w = f.normals[pos[hit]]
+        r = np.einsum("ij,ij->i", n_w, p_all[hit] - f.centroids[pos[hit]])
+        ok = np.abs(r) < 3.0 * noise.residual_ref_m
+        n_in = int(np.count_nonzero(ok))
+        if n_in >= noise.min_matches:
+            p_world, n_w, r = p_all[hit][ok], n_w[ok], r[ok]
+            break
     if n_in < noise.min_matches:
         return RegistrationQuality(n_in, float("nan"), nan6, none.eigenvectors, none.degenerate, None)
-    residual = float(np.sqrt(np.mean(r[inlier] ** 2)))
+    residual = float(np.sqrt(np.mean(r**2)))
     # Body-frame points and normals: the Jacobian is then the right perturbation GTSAM uses for Pose3.
     T_world_body = T_world_lidar @ np.linalg.inv(T_body_lidar)
     R_wb = T_world_body[:3, :3]
-    q = (p_world[hit][inlier] - T_world_body[:3, 3]) @ R_wb
-    n_b = n_w[inlier] @ R_wb
+    q = (p_world - T_world_body[:3, 3]) @ R_wb
+    n_b = n_w @ R_wb
     lever = noise.lever_m
     J = np.concatenate([np.cross(q, n_b) / lever, n_b], axis=1)  # scaled: rotation measured as lever * angle
     H = J.T @ J / n_in

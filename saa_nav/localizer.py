@@ -35,9 +35,8 @@ from saa_nav.health import HealthMonitor
 from saa_nav.initialization import analyse_window, rotation_between, rotation_from_gravity
 from saa_nav.lidar_odometry import (
     GuidedKissICP,
-    PlaneFeatures,
+    PlaneReference,
     kiss_config,
-    plane_features,
     registration_quality,
     relative_timestamps,
 )
@@ -98,7 +97,7 @@ class Localizer:
         self._bias = None
         self._cov = np.zeros((9, 9))
         self._state_t_ns: int | None = None
-        self._features = PlaneFeatures(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), 1.0)
+        self._features = PlaneReference(np.zeros((0, 3)), self.cfg.lidar_noise.feature_voxel_m)
         self._mi: list[tuple[int, np.ndarray]] = []  # in-motion init: (t_ns, T_world_body) from LIDAR odometry
         self._mi_bias = (np.zeros(3), np.zeros(3))
         self._mi_threshold_scale = 1.0
@@ -338,7 +337,8 @@ class Localizer:
     def _update_features(self, reg, T_wb: np.ndarray) -> None:
         T_wl = T_wb @ self.T_body_lidar
         pts = reg.frame_downsample @ T_wl[:3, :3].T + T_wl[:3, 3]
-        self._features = plane_features(pts, self.cfg.lidar_noise.feature_voxel_m)
+        n = self.cfg.lidar_noise
+        self._features = PlaneReference(pts, n.feature_voxel_m, n.feature_levels)
 
     def _initialize(self, scan: LidarScan, force_motion: bool = False) -> list[NavStateEstimate]:
         """First scan: static start (gravity + gyro bias, v = 0) or the start of the in-motion initialisation."""

@@ -46,6 +46,7 @@ class FusionSmoother:
         params.relinearizeSkip = cfg.relinearize_skip
         # Reuse the slots of marginalised factors, so that the factor index does not grow over a long flight.
         params.findUnusedFactorSlots = True
+        params.setFactorization(cfg.factorization)
         self._smoother = gtsam.IncrementalFixedLagSmoother(cfg.lag_s, params)
         self.index = -1
         self._t0_ns: int | None = None

@@ -12,8 +12,15 @@ from hw.rig import RigConfig, transform_from_xyz_rpy
 from saa_nav import Localizer, NavConfig, NavError
 from saa_nav.config import KissSettings, LidarNoiseConfig
 from saa_nav.initialization import analyse_window, rotation_from_gravity
-from saa_nav.lidar_odometry import GuidedKissICP, plane_features, registration_quality, relative_timestamps
+from saa_nav.lidar_odometry import (
+    GuidedKissICP,
+    PlaneReference,
+    plane_features,
+    registration_quality,
+    relative_timestamps,
+)
 from saa_nav.preintegration import make_pim_params, new_pim, propagate_covariance
+from saa_nav.smoother import FusionSmoother
 
 G = 9.80665
 
@@ -182,6 +189,67 @@ def test_corridor_is_degenerate_along_its_axis_and_box_is_not():
     qb = registration_quality(box[::3], np.eye(4), T_bl, ref_b, noise)
     assert qb.n_degenerate == 0
     assert np.all(np.sqrt(np.diag(qb.covariance))[3:] < 0.2)
+
+
+def _beam_lines(normal_axis: int, offset: float, rng, beam_step_m: float = 3.0, step_m: float = 0.49):
+    """A far facade as a VLP-16 sees it: horizontal beam lines ``beam_step_m`` apart, a point every ``step_m``
+    along them (0.4 deg azimuth, the 20 Hz mode, at 70 m), with 2 cm range noise."""
+    z = np.arange(-12.0, 12.0 + 1e-9, beam_step_m)
+    u = np.arange(-40.0, 40.0, step_m)
+    pts = np.zeros((z.size * u.size, 3))
+    other = 1 - normal_axis if normal_axis < 2 else 0
+    pts[:, normal_axis] = offset
+    pts[:, other] = np.tile(u, z.size)
+    pts[:, 2] = np.repeat(z, u.size)
+    return pts + rng.normal(0.0, 0.02, pts.shape)
+
+
+def test_far_facades_are_matched_at_a_coarser_feature_voxel():
+    """Beam lines 3 m apart with 4 points per 2 m: no 2 m voxel yields a plane, so without the coarser levels the
+    scan gives no LIDAR factor at all; a 4-8 m voxel spans two lines and finds the facades (which observe x and y,
+    not z: the coarse levels require two-dimensional support, so no beam line is taken for a horizontal plane)."""
+    rng = np.random.default_rng(5)
+    noise = LidarNoiseConfig()
+    pts = np.concatenate([_beam_lines(0, 70.0, rng), _beam_lines(1, -60.0, rng), _beam_lines(0, -80.0, rng)])
+    src = pts + rng.normal(0.0, 0.02, pts.shape)
+    fine = registration_quality(src, np.eye(4), np.eye(4), plane_features(pts, noise.feature_voxel_m), noise)
+    assert fine.covariance is None and fine.n_matches < noise.min_matches
+    assert registration_quality(src, np.eye(4), np.eye(4), PlaneReference(pts, 2.0, 1), noise).covariance is None
+    ref = PlaneReference(pts, noise.feature_voxel_m, noise.feature_levels)
+    q = registration_quality(src, np.eye(4), np.eye(4), ref, noise)
+    assert q.covariance is not None and q.n_matches >= noise.min_matches
+    sd = np.sqrt(np.diag(q.covariance))[3:]
+    assert sd[0] < 0.2 and sd[1] < 0.2 and sd[2] > 10.0
+    # without the two-dimensional support test the coarse level takes beam lines for horizontal planes
+    spurious = plane_features(pts, 2.0 * noise.feature_voxel_m)
+    assert np.count_nonzero(np.abs(spurious.normals[:, 2]) > 0.9) >= 5
+    assert not np.any(np.abs(ref.features(1).normals[:, 2]) > 0.9)
+
+
+@pytest.mark.parametrize("factorization", ["QR", "CHOLESKY"])
+def test_loose_restart_prior_beside_the_bias_walk_is_solvable(factorization):
+    """A re-initialisation's 0.15 m pose prior next to one scan's bias random walk (information ~1e11): Cholesky
+    squares that condition number and reports an indeterminate system on this well-posed graph; QR (the default)
+    solves it. This is the graph every restart started with in a feature-poor area, so every restart failed."""
+    cfg = NavConfig()
+    pim = new_pim(make_pim_params(cfg), np.zeros(3), np.zeros(3))
+    for _ in range(20):
+        pim.integrateMeasurement(np.array([0.0, 0.0, G]), np.zeros(3), 0.005)
+    import gtsam
+
+    v0 = np.array([5.0, 0.0, 0.0])
+    pred = pim.predict(gtsam.NavState(gtsam.Rot3(), np.zeros(3), v0), gtsam.imuBias.ConstantBias())
+    sm = FusionSmoother(cfg.smoother.model_copy(update={"factorization": factorization}))
+    sm.initialize(0, np.eye(4), v0, np.zeros(3), np.zeros(3), np.array([0.0157] * 3 + [0.15] * 3), 0.5, 0.0196, 0.0024)
+    if factorization == "CHOLESKY":
+        with pytest.raises(RuntimeError, match="Indeterminant|Indeterminate"):
+            sm.add_state(100_000_000, pim, pred)
+        return
+    assert cfg.smoother.factorization == "QR"
+    sm.add_state(100_000_000, pim, pred)
+    st = sm.state()
+    assert np.allclose(st.v_world_mps, v0, atol=1e-6)
+    assert np.allclose(st.T_world_body[:3, 3], v0 * 0.1, atol=1e-6)
 
 
 def test_residual_inflates_the_covariance():
