@@ -62,6 +62,7 @@ class RunResult:
     health: dict[str, dict[str, int]] = field(default_factory=dict)
     streams: list = field(default_factory=list)
     truth_note: str = ""
+    nav_config: object = None  # the NavConfig the localizers ran with (the recording's mounting and IMU model)
 
 
 _TRUTH_WORDS = ("truth", "ground_truth", "groundtruth", "gt_poses", "/gt", "gt/", "mocap", "vicon")
@@ -168,6 +169,7 @@ def run_localizers(
             )
         out.streams = rec.streams()
         cfg = _nav_config_for(rec, nav_cfg)
+        out.nav_config = cfg
         locs = {m: Localizer(cfg, mode=m) for m in modes}
         states: dict[str, list] = {m: [] for m in modes}
         wall = dict.fromkeys(modes, 0.0)
@@ -335,7 +337,7 @@ def _truth_at_estimate_stamps(arrays: dict) -> Trajectory:
 
 
 def write_outputs(out_dir: Path, metrics: dict, arrays: dict, run: RunResult, config_yaml: str) -> None:
-    """metrics.json, fused/lidar_only/truth .tum, config.yaml, plots/*.png and report.md."""
+    """metrics.json, fused/lidar_only/truth .tum, config.yaml, nav_effective.yaml, plots/*.png and report.md."""
     from eval.report import write_plots, write_report
     from eval.tum import write_tum
 
@@ -348,6 +350,14 @@ def write_outputs(out_dir: Path, metrics: dict, arrays: dict, run: RunResult, co
     write_tum(out_dir / "truth.tum", _truth_at_estimate_stamps(arrays))
     write_tum(out_dir / "truth_raw.tum", arrays["_truth"])
     (out_dir / "config.yaml").write_text(config_yaml)
+    if run.nav_config is not None:
+        import yaml
+
+        # config.yaml is the configuration as given; a recording with its own LIDAR mounting or IMU model (KITTI,
+        # the KITTI replay's /saa/rig) replaces those, and this file shows what the localizers really used.
+        (out_dir / "nav_effective.yaml").write_text(
+            yaml.safe_dump({"nav": run.nav_config.model_dump(mode="json")}, sort_keys=False)
+        )
     plots = write_plots(out_dir / "plots", arrays, metrics)
     write_report(out_dir / "report.md", metrics, plots)
 

@@ -56,3 +56,26 @@ def test_kitti_first_ten_scans_follow_the_ground_truth(kitti_first_second, mode)
     if mode == "fused":
         assert res.skipped["lidar: scans without IMU (LIDAR-only odometry)"] == 10
         assert res.skipped["imu: outages (not integrated)"] == 1
+
+
+def test_run_records_the_localizers_effective_config(shared_data, tmp_path):
+    """A KITTI folder brings its own LIDAR mounting and IMU model: the run says which configuration the localizers
+    really used (nav_effective.yaml), not only the one given (the thesis rig's 0.15 m LIDAR mast)."""
+    import yaml
+
+    from eval.eval_traj import evaluate_run, run_localizers, write_outputs
+    from hw.kitti import KittiRecording
+
+    folder = data_file(shared_data, "kitti00/velodyne_first10").parent
+    run = run_localizers(folder, NavConfig(), modes=("lidar_only",))
+    rec = KittiRecording(folder, kinds=["imu"])
+    np.testing.assert_allclose(np.asarray(run.nav_config.T_body_lidar), rec.T_body_lidar, atol=1e-12)
+    assert run.nav_config.rig.imu == rec.imu_noise
+    from eval.eval_traj import EvalOptions, load_truth_poses
+
+    run.truth_poses = load_truth_poses(folder, "kitti")
+    metrics, arrays = evaluate_run(run, EvalOptions(truth="kitti"))
+    write_outputs(tmp_path, metrics, arrays, run, "nav: {}\n")
+    eff = yaml.safe_load((tmp_path / "nav_effective.yaml").read_text())["nav"]
+    np.testing.assert_allclose(eff["T_body_lidar"], rec.T_body_lidar, atol=1e-12)
+    assert eff["rig"]["imu"]["accel_bias_random_walk"] == rec.imu_noise.accel_bias_random_walk

@@ -8,9 +8,18 @@ Sources and assumptions (each one checked or stated):
   ``t_ns = round(time_of_day_s * 1e9)``; truth t = 0 (first camera frame) at 46535.00 s. Verified here by
   :func:`clock_offset_check` (truth yaw rate against the gyro z axis over the whole drive): the RMS residual is
   smallest within +-10 ms of 46535.00 s (see the test and the run notes).
-- IMU: ``KittiEquivBiasedImu.txt`` rows as recorded (OXTS RT3003 at 100 Hz; its first row is isolated, followed by
-  a 1.9 s gap, both kept). IMU frame = body frame = OXTS (x forward, y left, z up), as GTSAM's KITTI example uses it
-  (BodyP identity); specific force (+9.8 on z at rest), rad/s. Its biases are whatever the real sensor had.
+- IMU: ``KittiEquivBiasedImu.txt`` rows as recorded, but for its dropouts (below): OXTS RT3003 at 100 Hz; its first
+  row is isolated, followed by a 1.9 s gap, both kept. IMU frame = body frame = OXTS (x forward, y left, z up), as
+  GTSAM's KITTI example uses it (BodyP identity); specific force (+9.8 on z at rest), rad/s. Its biases are whatever the real sensor had.
+- IMU dropouts: in 8 stretches of 1.5-1.7 s (12.6 s of the 471 s: 35.9, 198.2, 202.6, 219.2, 235.8, 278.5, 305.1,
+  307.3 s after truth t = 0) the IMU file's rows are a straight line drawn across a dropout of the unit (found by
+  :func:`interpolated_imu_spans`), and KITTI's poses hold a constant twist through the same stretches. Neither is a
+  measurement, and across a dropout they disagree with each other and with the measured poses after it by up to
+  11 deg of yaw and 4 deg of pitch; replaying them made the fused localizer's gyro contradict the sweeps by degrees
+  four times within 40 s (198-237 s), which is where its drift on the full replay came from. The replay bridges each
+  dropout with a smooth motion between the refined states on either side and re-synthesises the IMU rows inside
+  from that motion (:func:`refine_truth_with_imu`), so that the IMU measures what the LIDAR sees there too; the
+  other 97 % of the rows are replayed as recorded. ``keep_interpolated_imu=True`` restores the old behaviour.
 - GPS: ``KittiGps_converted.txt`` (1 Hz, local metres taken as ENU) turned into WGS-84 by hw.kitti around its
   documented nominal origin ``hw.kitti.KITTI_NOMINAL_ORIGIN_LLA`` (Karlsruhe); the replay does not re-project it.
   It lives in the reader's local frame, not the replay's gravity-aligned world: GPS is evaluation-only anyway.
@@ -54,10 +63,12 @@ from hw.records import GnssFix, ImuSample, PoseStamped, Record
 from hw.rig import LidarModel
 from saa_nav.initialization import rotation_between
 
-__all__ = ["KittiReplayConfig", "KittiReplayPlan", "TruthInterpolator", "clock_offset_check", "plan_kitti_replay",
-           "simulate_kitti_replay"]
+__all__ = ["KittiReplayConfig", "KittiReplayPlan", "TruthInterpolator", "clock_offset_check", "interpolated_imu_spans",
+           "plan_kitti_replay", "refine_truth_with_imu", "simulate_kitti_replay"]
 
 LIDAR_HEIGHT_ABOVE_ROAD_M = 1.73  # KITTI setup: the Velodyne's height above the road
+# KITTI's held twist runs one pose past the IMU's interpolated rows (e.g. rows to 199.78 s, held poses to 199.87 s).
+_DROPOUT_POSE_MARGIN_S = 0.15
 
 
 class KittiReplayConfig(BaseModel):
@@ -78,6 +89,11 @@ class KittiReplayConfig(BaseModel):
     refine_truth: bool = Field(True, description="make the motion consistent with the real IMU (see the module doc)")
     truth_sigma_m: float = Field(0.15, gt=0, description="KITTI pose accuracy assumed by the refinement")
     truth_sigma_deg: float = Field(0.3, gt=0)
+    keep_interpolated_imu: bool = Field(
+        False,
+        description="replay the IMU rows the dataset interpolated across the unit's dropouts as they are (they "
+        "contradict the motion by degrees); default: bridge the dropouts (see refine_truth_with_imu)",
+    )
 
 
 class TruthInterpolator:
@@ -144,8 +160,32 @@ def clock_offset_check(t_truth_s, T_truth, t_imu_s, gyro, offsets_s) -> np.ndarr
         out.append(float(np.sqrt(np.mean((g[ok] - w[ok]) ** 2))))
     return np.array(out)
 
+
+def interpolated_imu_spans(t_s: np.ndarray, accel: np.ndarray, gyro: np.ndarray, min_samples: int = 10,
+                           gyro_tol_radps2: float = 1e-3, accel_tol_mps3: float = 1e-2) -> np.ndarray:
+    """(K, 2) start/end times (s) of stretches where the IMU rows are a straight line in time on all six axes:
+    samples made up by linear interpolation across a dropout of the unit, not measured.
+
+    KITTI 00's ``KittiEquivBiasedImu.txt`` has 8 such stretches of 1.5-1.7 s (12.6 s in all: 35.9, 198.2, 202.6,
+    219.2, 235.8, 278.5, 305.1, 307.3 s after truth t = 0); KITTI's poses hold a constant twist through the same
+    dropouts. A measured row's slope changes by more than 0.07 rad/s^2 from one sample to the next in 95 % of the
+    drive (OXTS noise alone does that); an interpolated one by < 1e-9. t_s (N,) s, accel (N, 3), gyro (N, 3)."""
+    if t_s.size < min_samples + 2:
+        return np.zeros((0, 2))
+    dt = np.diff(t_s)[:, None]
+    bend_g = np.abs(np.diff(np.diff(gyro, axis=0) / dt, axis=0)).max(axis=1)
+    bend_a = np.abs(np.diff(np.diff(accel, axis=0) / dt, axis=0)).max(axis=1)
+    straight = np.r_[False, (bend_g < gyro_tol_radps2) & (bend_a < accel_tol_mps3), False]
+    # straight[i + 1] is True when sample i + 1 lies on the line through samples i and i + 2.
+    edges = np.diff(straight.astype(np.int8))
+    starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+    keep = ends - starts >= min_samples
+    return np.column_stack([t_s[starts[keep]], t_s[ends[keep] + 1]]) if keep.any() else np.zeros((0, 2))
+
+
 def refine_truth_with_imu(ts: np.ndarray, T: np.ndarray, ti: np.ndarray, acc: np.ndarray, gyr: np.ndarray,
-                          noise, gravity_mps2: float, sigma_m: float, sigma_rad: float):
+                          noise, gravity_mps2: float, sigma_m: float, sigma_rad: float,
+                          dropout_spans_s: np.ndarray | None = None, rng: np.random.Generator | None = None):
     """KITTI's poses made consistent with the real IMU: a GTSAM batch smoother with a state (pose, velocity,
     bias) at every truth time, a CombinedImuFactor between consecutive states (the IMU's own noise model) and the
     KITTI pose as a prior (``sigma_m``, ``sigma_rad``). Only truth times inside continuous IMU coverage are kept.
@@ -155,8 +195,20 @@ def refine_truth_with_imu(ts: np.ndarray, T: np.ndarray, ti: np.ndarray, acc: np
     disagrees with them there by 0.3-0.6 m/s over a second. Sweeps ray-cast along such steps and the real IMU then
     contradict each other, and a benchmark of IMU + LIDAR fusion would measure that contradiction.
 
-    Returns (t_s (K,), T (K, 4, 4) refined poses at the kept truth times, dense_t_s (M,), dense_T (M, 4, 4) at
-    every IMU sample in between (the IMU integrated from each refined state), first kept truth index)."""
+    IMU dropouts (``dropout_spans_s`` (M, 2) s, from :func:`interpolated_imu_spans`): there the IMU rows are a
+    straight line drawn across the dropout and KITTI's poses a held twist, neither measured; across the 1.5 s the
+    two disagree with each other and with the measured poses after the dropout by up to 11 deg of yaw and 4 deg of
+    pitch (KITTI 00 at 278 s and 219 s). The smoother then has no IMU factor and no KITTI prior over the dropout
+    (states from its start to ``_DROPOUT_POSE_MARGIN_S`` after its end are left out); the motion across it is a
+    cubic Hermite curve between the refined states on either side (position, velocity; rotation in the tangent
+    space with the measured body rates at the ends), and the IMU rows inside are re-synthesised from that curve
+    (specific force and rate, plus the refined bias before the dropout and white noise at the IMU's densities),
+    so that the replayed IMU measures the motion the sweeps are cast along. ``rng`` draws that noise (None: none).
+
+    Returns (t_s (K,), T (K, 4, 4) refined poses at the kept truth times (on the curve inside dropouts),
+    dense_t_s (M,), dense_T (M, 4, 4) at every IMU sample in between (the IMU integrated from each refined state,
+    the curve inside dropouts), first kept truth index, the re-synthesised IMU rows (row indices (R,), accel (R, 3),
+    gyro (R, 3)))."""
     import gtsam
     from gtsam.symbol_shorthand import B, V, X
 
@@ -167,6 +219,12 @@ def refine_truth_with_imu(ts: np.ndarray, T: np.ndarray, ti: np.ndarray, acc: np
         raise ConfigError("refine_truth_with_imu: the IMU is not continuous over the drive")
     keep = np.nonzero((ts >= t_first) & (ts <= ti[-1]))[0]
     ts_k, T_k = ts[keep], T[keep]
+    spans = np.zeros((0, 2)) if dropout_spans_s is None else np.asarray(dropout_spans_s, float).reshape(-1, 2)
+    inside = np.zeros(len(ts_k), bool)
+    for a, b in spans:
+        inside |= (ts_k > a) & (ts_k < b + _DROPOUT_POSE_MARGIN_S)
+    inside[0] = inside[-1] = False  # the drive's first and last truth poses always anchor it
+    node = np.nonzero(~inside)[0]  # truth states in the graph
     p = gtsam.PreintegrationCombinedParams.MakeSharedU(gravity_mps2)
     I3 = np.eye(3)
     p.setAccelerometerCovariance(I3 * noise.accel_noise_density**2)
@@ -180,37 +238,133 @@ def refine_truth_with_imu(ts: np.ndarray, T: np.ndarray, ti: np.ndarray, acc: np
     P = T_k[:, :3, 3]
     v0 = np.gradient(P, ts_k, axis=0)
     bias0 = gtsam.imuBias.ConstantBias()
-    graph.add(gtsam.PriorFactorConstantBias(B(0), bias0, gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
-    graph.add(gtsam.PriorFactorVector(V(0), v0[0], gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
-    pims = []
-    for k in range(len(ts_k)):
+
+    def bridged(i: int, j: int) -> bool:
+        """True when the interval between truth states i < j overlaps a dropout (no IMU factor across it)."""
+        return bool(np.any((spans[:, 0] < ts_k[j]) & (spans[:, 1] > ts_k[i])))
+
+    for n, k in enumerate(node):
         graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_k[k]), pose_noise))
         values.insert(X(k), gtsam.Pose3(T_k[k]))
         values.insert(V(k), v0[k])
         values.insert(B(k), bias0)
-        if k == 0:
+        if n == 0:
+            graph.add(gtsam.PriorFactorConstantBias(B(k), bias0, gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
+            graph.add(gtsam.PriorFactorVector(V(k), v0[k], gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
             continue
-        pim = _integrate(p, bias0, ti, acc, gyr, ts_k[k - 1], ts_k[k])
-        pims.append(pim)
-        graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
+        if bridged(node[n - 1], k):
+            # After a dropout: the bias walks on as the IMU model says (a fresh bias prior on a stretch as short as
+            # the 0.3 s between KITTI's dropouts at 306.7 and 307.3 s leaves GTSAM an indeterminate system), and
+            # the velocity gets a weak prior (the poses and the IMU fix it within a few states).
+            dts = math.sqrt(ts_k[k] - ts_k[node[n - 1]])
+            walk = np.array([noise.accel_bias_random_walk] * 3 + [noise.gyro_bias_random_walk] * 3) * dts
+            graph.add(gtsam.BetweenFactorConstantBias(B(node[n - 1]), B(k), bias0,
+                                                      gtsam.noiseModel.Diagonal.Sigmas(walk)))
+            graph.add(gtsam.PriorFactorVector(V(k), v0[k], gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+            continue
+        pim = _integrate(p, bias0, ti, acc, gyr, ts_k[node[n - 1]], ts_k[k])
+        graph.add(gtsam.CombinedImuFactor(X(node[n - 1]), V(node[n - 1]), X(k), V(k), B(node[n - 1]), B(k), pim))
     lm = gtsam.LevenbergMarquardtParams()
     lm.setMaxIterations(50)
     res = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
-    T_out = np.array([res.atPose3(X(k)).matrix() for k in range(len(ts_k))])
+    T_out = np.array(T_k, float)
+    for k in node:
+        T_out[k] = res.atPose3(X(k)).matrix()
     dense_t, dense_T = [], []
-    for k in range(len(ts_k) - 1):
-        nav = gtsam.NavState(res.atPose3(X(k)), res.atVector(V(k)))
-        bias = res.atConstantBias(B(k))
-        inside = ti[(ti > ts_k[k]) & (ti < ts_k[k + 1])]
-        dense_t.append(ts_k[k])
-        dense_T.append(T_out[k])
-        for q in inside:
-            pim = _integrate(p, bias, ti, acc, gyr, ts_k[k], q)
-            dense_t.append(q)
-            dense_T.append(pim.predict(nav, bias).pose().matrix())
+    rows, rows_acc, rows_gyr = [], [], []
+    g_world = np.array([0.0, 0.0, -gravity_mps2])
+    for n in range(len(node) - 1):
+        i, j = node[n], node[n + 1]
+        bias = res.atConstantBias(B(i))
+        q = np.nonzero((ti > ts_k[i]) & (ti < ts_k[j]))[0]
+        dense_t.append(ts_k[i])
+        dense_T.append(T_out[i])
+        if not bridged(i, j):
+            nav = gtsam.NavState(res.atPose3(X(i)), res.atVector(V(i)))
+            for r in q:
+                pim = _integrate(p, bias, ti, acc, gyr, ts_k[i], ti[r])
+                dense_t.append(ti[r])
+                dense_T.append(pim.predict(nav, bias).pose().matrix())
+            continue
+        # A dropout: the Hermite curve from state i to state j, and the IMU re-synthesised along it.
+        w_i = gyr[max(int(np.searchsorted(ti, ts_k[i], side="right")) - 1, 0)] - bias.gyroscope()
+        w_j = gyr[max(int(np.searchsorted(ti, ts_k[j], side="right")) - 1, 0)] - res.atConstantBias(B(j)).gyroscope()
+        curve = _HermiteBridge(ts_k[i], T_out[i], res.atVector(V(i)), w_i, ts_k[j], T_out[j], res.atVector(V(j)), w_j)
+        for k in range(i + 1, j):
+            T_out[k] = curve.pose(np.array([ts_k[k]]))[0]
+        if q.size:
+            Tq = curve.pose(ti[q])
+            dense_t.extend(ti[q])
+            dense_T.extend(Tq)
+            R = Tq[:, :3, :3]
+            f = np.einsum("nji,nj->ni", R, curve.accel(ti[q]) - g_world) + bias.accelerometer()
+            w = curve.body_rate(ti[q]) + bias.gyroscope()
+            if rng is not None:
+                rate = 1.0 / float(np.median(np.diff(ti)))
+                f = f + rng.normal(0.0, noise.accel_noise_density * math.sqrt(rate), f.shape)
+                w = w + rng.normal(0.0, noise.gyro_noise_density * math.sqrt(rate), w.shape)
+            rows.append(q)
+            rows_acc.append(f)
+            rows_gyr.append(w)
     dense_t.append(ts_k[-1])
     dense_T.append(T_out[-1])
-    return ts_k, T_out, np.array(dense_t), np.array(dense_T), int(keep[0])
+    patch = (
+        np.concatenate(rows) if rows else np.zeros(0, np.int64),
+        np.concatenate(rows_acc) if rows else np.zeros((0, 3)),
+        np.concatenate(rows_gyr) if rows else np.zeros((0, 3)),
+    )
+    return ts_k, T_out, np.array(dense_t), np.array(dense_T), int(keep[0]), patch
+
+
+class _HermiteBridge:
+    """A smooth motion over [t0, t1] s between two states: cubic Hermite position (end positions and velocities,
+    world) and rotation ``R0 Exp(r(s))`` with r a cubic Hermite in the tangent space (r(0) = 0,
+    r(1) = Log(R0^T R1), end slopes from the body rates w0, w1 rad/s; the right Jacobian at the far end is ignored,
+    a kink of a fraction of the rate where the measured IMU resumes)."""
+
+    def __init__(self, t0, T0, v0, w0, t1, T1, v1, w1) -> None:
+        from eval.sim.trajectory import so3_log
+
+        self.t0, self.D = float(t0), float(t1 - t0)
+        self.R0 = np.asarray(T0[:3, :3], float)
+        self.p = (np.asarray(T0[:3, 3], float), np.asarray(T1[:3, 3], float),
+                  np.asarray(v0, float) * self.D, np.asarray(v1, float) * self.D)
+        self.r = (np.zeros(3), so3_log((self.R0.T @ T1[:3, :3])[None])[0],
+                  np.asarray(w0, float) * self.D, np.asarray(w1, float) * self.D)
+
+    @staticmethod
+    def _herm(c, s, deriv: int = 0):
+        y0, y1, m0, m1 = c
+        s = s[:, None]
+        if deriv == 0:
+            h = (2 * s**3 - 3 * s**2 + 1, -2 * s**3 + 3 * s**2, s**3 - 2 * s**2 + s, s**3 - s**2)
+        else:  # second derivative in s
+            h = (12 * s - 6, -12 * s + 6, 6 * s - 4, 6 * s - 2)
+        return h[0] * y0 + h[1] * y1 + h[2] * m0 + h[3] * m1
+
+    def _rot(self, t):
+        from eval.sim.trajectory import so3_exp
+
+        return self.R0 @ so3_exp(self._herm(self.r, (np.asarray(t) - self.t0) / self.D))
+
+    def pose(self, t) -> np.ndarray:
+        s = (np.asarray(t, float) - self.t0) / self.D
+        out = np.tile(np.eye(4), (s.size, 1, 1))
+        out[:, :3, :3] = self._rot(t)
+        out[:, :3, 3] = self._herm(self.p, s)
+        return out
+
+    def accel(self, t) -> np.ndarray:
+        """World acceleration (m/s^2) at times t (N,) s."""
+        return self._herm(self.p, (np.asarray(t, float) - self.t0) / self.D, 2) / self.D**2
+
+    def body_rate(self, t, h: float = 1e-4) -> np.ndarray:
+        """Body angular rate (rad/s) at times t (N,) s (central difference of the rotation)."""
+        from eval.sim.trajectory import so3_log
+
+        t = np.asarray(t, float)
+        Ra, Rb = self._rot(t - h), self._rot(t + h)
+        return so3_log(np.swapaxes(Ra, 1, 2) @ Rb) / (2 * h)
 
 
 def _integrate(params, bias, ti, acc, gyr, a: float, b: float):
@@ -363,9 +517,20 @@ def plan_kitti_replay(kitti_dir: str | Path, cfg: KittiReplayConfig | None = Non
 
         meta = getattr(rec, "imu_metadata", None)
         noise = kitti_imu_noise(meta, bias_walk_floor=False) if meta else ImuNoise()
-        ts_r, T_r, dense_t, dense_T, k0 = refine_truth_with_imu(
-            ts, T, ti, acc, gyr, noise, RigConfig().gravity_mps2, cfg.truth_sigma_m, math.radians(cfg.truth_sigma_deg)
+        spans = interpolated_imu_spans(ti, acc, gyr)
+        notes["IMU dropouts"] = (
+            f"{len(spans)} stretches of interpolated IMU rows ({float(np.sum(np.diff(spans, axis=1))):.1f} s: "
+            + ", ".join(f"{a - ts[0]:.1f}" for a, _ in spans) + " s after truth t = 0); "
+            + ("kept as recorded" if cfg.keep_interpolated_imu else "bridged, IMU rows re-synthesised")
         )
+        ts_r, T_r, dense_t, dense_T, k0, patch = refine_truth_with_imu(
+            ts, T, ti, acc, gyr, noise, RigConfig().gravity_mps2, cfg.truth_sigma_m, math.radians(cfg.truth_sigma_deg),
+            None if cfg.keep_interpolated_imu else spans,
+            np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(3)[2]),
+        )
+        rows, f_new, w_new = patch
+        for r, f, w in zip(rows, f_new, w_new, strict=True):
+            imu[r] = ImuSample(imu[r].t_ns, f, w, frame_id=imu[r].frame_id)
         dp = np.linalg.norm(T_r[:, :3, 3] - T[k0:, :3, 3], axis=1)
         dR = np.einsum("nji,njk->nik", T_r[:, :3, :3], T[k0:, :3, :3])
         dang = np.degrees(np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)))
