@@ -161,6 +161,15 @@ class HealthConfig(_Strict):
     max_gyro_bias_radps: float = Field(0.2, gt=0)
     max_position_std_m: float = Field(50.0, gt=0)
     max_rejected_scans: int = Field(5, gt=0, description="consecutive gated-out scans before re-initialising")
+    consistency_scans: int = Field(20, gt=0, description="accepted scans over which the gate's distance is averaged")
+    max_mean_gate_d2: float = Field(
+        10.0,
+        gt=0,
+        description="mean Mahalanobis^2 (6 dof) of accepted scans against the IMU prediction above which the "
+        "estimate is degraded: accepted one by one, yet persistently at the edge of the gate (simulated city "
+        "flight: mean 1.0, 2 s mean at most 3.1; KITTI's interpolated IMU dropouts: 16-29 for 8 s with the tilt "
+        "5 deg wrong)",
+    )
 
     @model_validator(mode="after")
     def _order(self):

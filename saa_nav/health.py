@@ -1,7 +1,10 @@
-"""The health flag: ok / degraded / stale / diverged, from the age of the last accepted LIDAR factor, IMU gaps and
-plausibility limits on the estimate (speed, biases, position uncertainty, finiteness)."""
+"""The health flag: ok / degraded / stale / diverged, from the age of the last accepted LIDAR factor, IMU gaps, the
+LIDAR-IMU consistency of the accepted scans and plausibility limits on the estimate (speed, biases, position
+uncertainty, finiteness)."""
 
 from __future__ import annotations
+
+from collections import deque
 
 import numpy as np
 
@@ -21,11 +24,20 @@ class HealthMonitor:
         self.last_imu_gap_ns: int | None = None
         self.last_scan_degenerate = False
         self.rejected_in_a_row = 0
+        self.gate_d2: deque[float] = deque(maxlen=cfg.consistency_scans)
 
-    def lidar_accepted(self, t_ns: int, degenerate: bool) -> None:
+    def lidar_accepted(self, t_ns: int, degenerate: bool, gate_d2: float = 0.0) -> None:
+        """An accepted LIDAR factor; gate_d2 = its Mahalanobis^2 against the IMU prediction."""
         self.last_lidar_ok_ns = t_ns
         self.last_scan_degenerate = degenerate
         self.rejected_in_a_row = 0
+        self.gate_d2.append(float(gate_d2))
+
+    @property
+    def inconsistent(self) -> bool:
+        """LIDAR and IMU agree scan by scan, but only just, for a whole window: one of them is wrong."""
+        d = self.gate_d2
+        return len(d) == d.maxlen and float(np.mean(d)) > self.cfg.max_mean_gate_d2
 
     def lidar_rejected(self) -> None:
         self.rejected_in_a_row += 1
@@ -40,6 +52,7 @@ class HealthMonitor:
         self.last_lidar_ok_ns = t_ns
         self.rejected_in_a_row = 0
         self.last_scan_degenerate = False
+        self.gate_d2.clear()
 
     def divergence(
         self, v_world_mps: np.ndarray, accel_bias: np.ndarray, gyro_bias: np.ndarray, cov: np.ndarray
@@ -70,6 +83,12 @@ class HealthMonitor:
         if lidar_age > c.stale_after_s or imu_age > c.imu_stale_s:
             return Health.STALE
         gap_recent = self.last_imu_gap_ns is not None and (t_ns - self.last_imu_gap_ns) * 1e-9 < c.degraded_after_s
-        if lidar_age > c.degraded_after_s or self.last_scan_degenerate or self.rejected_in_a_row or gap_recent:
+        if (
+            lidar_age > c.degraded_after_s
+            or self.last_scan_degenerate
+            or self.rejected_in_a_row
+            or gap_recent
+            or self.inconsistent
+        ):
             return Health.DEGRADED
         return Health.OK

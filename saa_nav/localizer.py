@@ -582,9 +582,10 @@ class Localizer:
             cov_l = q.covariance
             if noise.tilt_sigma_rad > 0:
                 cov_l = cov_l + np.diag([noise.tilt_sigma_rad**2] * 2 + [0.0] * 4)
-            if self._gate(T_pred, cov_pred, T_icp, cov_l):
+            d2 = self._gate(T_pred, cov_pred, T_icp, cov_l)
+            if d2 < noise.gate_chi2:
                 factor = (T_icp, cov_l)
-                self.health_monitor.lidar_accepted(te, q.n_degenerate > 0)
+                self.health_monitor.lidar_accepted(te, q.n_degenerate > 0, d2)
             else:
                 self.skipped.skip("lidar", "scans gated out (disagree with IMU)")
                 self.health_monitor.lidar_rejected()
@@ -601,8 +602,9 @@ class Localizer:
             self._update_features(reg, self._T_wb)
         return out
 
-    def _gate(self, T_pred: np.ndarray, cov_pred: np.ndarray, T_icp: np.ndarray, cov_lidar: np.ndarray) -> bool:
-        """Chi-square test of the ICP pose against the IMU prediction (both in the body tangent at the prediction)."""
+    def _gate(self, T_pred: np.ndarray, cov_pred: np.ndarray, T_icp: np.ndarray, cov_lidar: np.ndarray) -> float:
+        """Mahalanobis^2 of the ICP pose against the IMU prediction (both in the body tangent at the prediction),
+        to be tested against ``lidar_noise.gate_chi2`` (inf when the combined covariance is singular)."""
         import gtsam
 
         xi = np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(T_pred) @ T_icp)))
@@ -611,10 +613,9 @@ class Localizer:
         P = J @ cov_pred[:6, :6] @ J.T
         S = P + cov_lidar
         try:
-            d2 = float(xi @ np.linalg.solve(S, xi))
+            return float(xi @ np.linalg.solve(S, xi))
         except np.linalg.LinAlgError:
-            return False
-        return d2 < self.cfg.lidar_noise.gate_chi2
+            return float("inf")
 
     def _add_state(self, t_ns: int, factor, kind: str) -> list[NavStateEstimate]:
         pred = self._pim.predict(self._nav, self._bias)

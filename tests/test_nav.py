@@ -324,3 +324,32 @@ def test_imu_sample_out_of_order_and_duplicates_are_counted():
         loc.process(ImuSample(t, acc, gyr))
     assert loc.skipped[("imu", "duplicate stamps")] == 1
     assert loc.skipped[("imu", "out-of-order stamps")] == 1
+
+
+# ---------------------------------------------------------------------------- health
+def test_persistent_edge_of_gate_agreement_degrades_the_health():
+    """Each scan passes the gate, yet the 2 s mean distance is far above a consistent filter's (6 dof: 6; the
+    simulated city flight: 1.0): one of the sensors is wrong, and the flag must say so instead of 'ok'."""
+    from saa_nav.config import HealthConfig
+    from saa_nav.health import HealthMonitor
+    from saa_nav.states import Health
+
+    cfg = HealthConfig()
+    mon = HealthMonitor(cfg)
+    t = 0
+    mon.imu(t, 0.005)
+    mon.reset(t)
+    for _ in range(cfg.consistency_scans):
+        t += 100_000_000
+        mon.imu(t, 0.005)
+        mon.lidar_accepted(t, False, 2.0)
+    assert mon.assess(t) == Health.OK
+    for k in range(cfg.consistency_scans):
+        t += 100_000_000
+        mon.imu(t, 0.005)
+        mon.lidar_accepted(t, False, 20.0)  # below the 40 gate every time
+        if k < cfg.consistency_scans // 3:
+            assert mon.assess(t) == Health.OK  # a few high values are noise, not a verdict
+    assert mon.inconsistent and mon.assess(t) == Health.DEGRADED
+    mon.reset(t)  # a re-initialisation starts the window again
+    assert not mon.inconsistent and mon.assess(t) == Health.OK
