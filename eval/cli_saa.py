@@ -120,6 +120,17 @@ def saa_eval(
         )
     console.print(table)
     console.print("feasibility: " + ", ".join(f"{k}: {v}" for k, v in report["feasibility_reasons"].items()))
+    fj = report["feasible_jerk_aware"]
+    console.print(
+        f"jerk-aware envelope (issue's formula + v_c a_max/(2 j_max)): {metrics['feasible_jerk_aware']} feasible; "
+        + ", ".join(f"{p} NMAC {fj[p]['nmac_count']} (RR {fj[p]['risk_ratio_nmac']:.3f})" for p in enc.POLICIES
+                    if p in fj)
+    )
+    hs = report["feasible"].get("predictive", {}).get("nmac_hindsight")
+    if hs is not None:
+        console.print("predictive NMACs inside the envelope, in hindsight (a probe with the intruder's track had a "
+                      "candidate clear of its true path / the first such probe was already too late / never "
+                      "tracked): " + ", ".join(f"{k}: {v}" for k, v in hs.items()))
     console.print(f"wrote {out}/metrics.json, report.json, encounters.csv, config.yaml and plots")
 
 

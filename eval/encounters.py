@@ -459,8 +459,12 @@ def feasibility(
     run of ``run_scans`` detectable scans after the last undetectable gap longer than ``gap_s`` (the tracker's coasting
     time) before the NMAC, or before the closest approach when the unequipped flight has no NMAC (a detection flicker
     far out, followed by a blind stretch longer than a track survives, does not give a usable track).
-    Returns ``{"feasible", "reason", "detect_range_m", "closing_speed_mps", "required_range_m"}``; reason is
-    ``"ok"``, ``"never detectable"`` or ``"detected too late for the closing speed"``.
+    Returns ``{"feasible", "reason", "detect_range_m", "closing_speed_mps", "required_range_m", "feasible_jerk",
+    "required_range_jerk_m"}``; reason is ``"ok"``, ``"never detectable"`` or ``"detected too late for the closing
+    speed"``. ``feasible`` / ``required_range_m`` are the issue's definition, unchanged. ``feasible_jerk`` /
+    ``required_range_jerk_m`` are a second, jerk-aware envelope reported beside it: a jerk-limited vehicle
+    reaches a_max only a_max / j_max after the command acts, which costs about v_c a_max / (2 j_max) more range
+    (the ramp's mean lag), so R_det >= v_c (t_latency + a_max / (2 j_max)) + v_c^2 / (2 a_max) + NMAC_h.
     """
     model = _detection_model(clutter)
     rel = intruder_m - own_m
@@ -488,16 +492,19 @@ def feasibility(
     lat, a_max, nmac = gcfg.latency_s, gcfg.limits.max_accel_mps2, gcfg.volumes.nmac_h_m
     if hits.size == 0:
         return dict(feasible=False, reason="never detectable", detect_range_m=float("nan"),
-                    closing_speed_mps=float("nan"), required_range_m=float("nan"))
+                    closing_speed_mps=float("nan"), required_range_m=float("nan"), feasible_jerk=False,
+                    required_range_jerk_m=float("nan"))
     k = start + int(hits[0])
     k2 = min(k + 1, len(r) - 1)
     k1 = max(k2 - 1, 0)
     v_c = float(-(r[k2] - r[k1]) / ((k2 - k1) * dt_s)) if k2 > k1 else 0.0
     vc = max(v_c, 0.0)  # an opening intruder needs no braking distance
-    need = vc * lat + vc**2 / (2 * a_max) + nmac
+    need = vc * lat + vc**2 / (2 * a_max) + nmac  # the issue's formula: never change it
+    need_j = need + vc * a_max / (2.0 * gcfg.limits.max_jerk_mps3)  # jerk-aware (docstring), reported beside it
     ok = bool(r[k] >= need)
     return dict(feasible=ok, reason="ok" if ok else "detected too late for the closing speed",
-                detect_range_m=float(r[k]), closing_speed_mps=v_c, required_range_m=float(need))
+                detect_range_m=float(r[k]), closing_speed_mps=v_c, required_range_m=float(need),
+                feasible_jerk=bool(r[k] >= need_j), required_range_jerk_m=float(need_j))
 
 
 # ------------------------------------------------------------------------------------------------------ one run
@@ -550,6 +557,7 @@ def run_encounter(
     act_delay = (cfg.actuation_delay_s if cfg.actuation_delay_s is not None
                  else max(g.latency_s - cfg.sensing_delay_s - ap.params.delay_s, 0.0))
     n_det = 0
+    hindsight: list[tuple[int, float]] = []  # (step, best hindsight NMAC margin) of the probes with an intruder track
     for k in range(K):
         t_ns = k * dt_ns
         own[k], vel[k], acc[k] = state.position_enu_m, state.velocity_enu_mps, state.accel_enu_mps2
@@ -566,16 +574,57 @@ def run_encounter(
         # start-up only (the sensing pipeline is running, nothing seen yet), not later.
         tr, tr_t = (latest_tracks, latest_t) if latest_tracks is not None else ([], t_ns)
         out = guid.step(t_ns, nav, tr, tr_t)
+        if policy == "predictive" and guid.last_probe is not None and guid.last_probe[0] == t_ns and any(
+                float(np.linalg.norm(t.position_m - spec.intruder_m[k])) < 2.0 for t in guid.last_tracks):
+            # a probe with a track of the intruder: could any candidate have avoided the NMAC from here (hindsight)?
+            hindsight.append((k, hindsight_best_margin(g, guid.last_probe, spec.intruder_m, dt)))
         cmd[k] = out.velocity_enu_mps
         reasons.append(str(out.reason))
         ap.receive(VelocitySetpoint(out.velocity_enu_mps, out.yaw_rate_radps), ap.t_s + act_delay)
         state = ap.step(dt)
     res = _metrics(spec, own, vel, acc, cmd, reasons, mission, g, cfg)
     res.update(policy=policy, index=spec.index, tracker=tracker_name, n_detections=n_det)
+    if policy == "predictive":
+        # Hindsight diagnosis of an NMAC (not part of the issue's envelope, which stays kinematic): "avoidable" when
+        # some probe before the NMAC, holding a track of the intruder, had a candidate that would have kept the true
+        # intruder outside NMAC; "unavoidable" when the first such probe already came too late; "never tracked".
+        rel = spec.intruder_m - own
+        hit = np.flatnonzero((np.hypot(rel[:, 0], rel[:, 1]) < g.volumes.nmac_h_m) & (np.abs(rel[:, 2]) < g.volumes.nmac_v_m))
+        if not res["nmac"]:
+            res["hindsight"] = ""
+        else:
+            before = [m for kk, m in hindsight if kk < hit[0]]
+            res["hindsight"] = ("never tracked" if not before else
+                                "avoidable" if max(before) >= 0.0 else "unavoidable")
+    else:
+        res["hindsight"] = ""
     if keep_series:
         res["series"] = dict(own_m=own, vel_mps=vel, intruder_m=spec.intruder_m, cmd_mps=cmd, reasons=reasons,
                              nominal_m=mission.dense(0.1)[1])
     return res
+
+
+def hindsight_best_margin(g: GuidanceConfig, probe: tuple, intruder_m: np.ndarray, dt_s: float) -> float:
+    """Hindsight check of one predictive probe: the best NMAC-cylinder margin over the probe's own candidate
+    velocities and ownship motion model (latency, acceleration limits) against the intruder's TRUE future path.
+
+    probe: ``Guidance.last_probe`` (t_ns, p m, v m/s, nominal m/s, previous command m/s, actuation latency s);
+    intruder_m: the truth path (K, 3) at ``dt_s`` steps. Margin = min over the look-ahead of
+    max(d_h / NMAC_h, d_v / NMAC_v) - 1; < 0 for every candidate means that from this probe on no velocity the
+    guidance could pick would have avoided the NMAC even with perfect knowledge of the intruder.
+    """
+    from saa_guidance.predictive import candidate_velocities, ownship_positions
+
+    t_ns, p, v, v_nom, prev, lat = probe
+    pc, vol = g.predictive, g.volumes
+    taus = np.arange(0.0, pc.lookahead_s + 1e-9, pc.probe_dt_s)
+    a_h, j_h, a_z, _ = g.limits.channel_limits()
+    cand = candidate_velocities(v_nom, prev, g.limits, pc)
+    own = ownship_positions(p, v, cand, taus, lat + 0.5 * a_h / j_h, a_h, a_z)
+    k = np.clip(int(round(t_ns * 1e-9 / dt_s)) + np.round(taus / dt_s).astype(int), 0, len(intruder_m) - 1)
+    rel = own - intruder_m[k][None]
+    m = np.maximum(np.hypot(rel[..., 0], rel[..., 1]) / vol.nmac_h_m, np.abs(rel[..., 2]) / vol.nmac_v_m) - 1.0
+    return float(m.min(axis=1).max())
 
 
 def _path_distance(points: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -740,7 +789,9 @@ def aggregate(rows: list[dict]) -> tuple[dict, dict]:
     ref = sum(r["results"]["none"]["nmac"] for r in rows) / n
     for p in POLICIES:
         pol[p] = _policy_stats(rows, p, ref)
-    metrics = {"policies": pol, "encounters": n, "feasible": len(feas)}
+    # The issue's keys, plus the count inside the jerk-aware envelope (see :func:`feasibility`; an extra key).
+    feas_j = [r for r in rows if r["feasibility"].get("feasible_jerk", r["feasibility"]["feasible"])]
+    metrics = {"policies": pol, "encounters": n, "feasible": len(feas), "feasible_jerk_aware": len(feas_j)}
 
     def block(sub: list[dict]) -> dict:
         if not sub:
@@ -754,6 +805,9 @@ def aggregate(rows: list[dict]) -> tuple[dict, dict]:
             s["lowc_risk_ratio"] = (s["lowc_rate"] / _policy_stats(sub, "none", None)["lowc_rate"]
                                     if _policy_stats(sub, "none", None)["lowc_rate"] else float("nan"))
             d[p] = s
+        # Hindsight split of the predictive NMACs (see run_encounter): could a candidate have avoided it at all?
+        hs = [r["results"]["predictive"].get("hindsight", "") for r in sub if r["results"]["predictive"]["nmac"]]
+        d["predictive"]["nmac_hindsight"] = {k: hs.count(k) for k in ("avoidable", "unavoidable", "never tracked")}
         return d
 
     def vc(r):
@@ -773,6 +827,13 @@ def aggregate(rows: list[dict]) -> tuple[dict, dict]:
         "all": block(rows),
         "feasible": block(feas),
         "infeasible": block([r for r in rows if not r["feasibility"]["feasible"]]),
+        # A second envelope, labelled: the issue's formula plus the jerk ramp (v_c a_max / (2 j_max)); "feasible"
+        # above is the issue's own definition.
+        "feasible_jerk_aware": block(feas_j),
+        "envelope_definitions": {
+            "feasible": "issue 7: R_det >= v_c t_latency + v_c^2 / (2 a_max) + NMAC_h",
+            "feasible_jerk_aware": "R_det >= v_c (t_latency + a_max / (2 j_max)) + v_c^2 / (2 a_max) + NMAC_h",
+        },
         "feasibility_reasons": reasons,
         "by_closing_speed_mps": bins,
         "by_kind": kinds,
@@ -807,8 +868,9 @@ def write_encounter_table(rows: list[dict], path: Path) -> None:
     """One CSV row per encounter and policy: labels, feasibility and every per-encounter metric."""
     metric_keys = ["min_sep_m", "min_sep_h_m", "nmac", "lowc", "contact", "max_dev_m", "extra_path_m",
                    "return_time_s", "returned", "peak_jerk_mps3", "peak_cmd_jerk_mps3", "peak_accel_mps2",
-                   "frac_avoiding", "frac_holding", "n_detections", "tracker"]
-    feas_keys = ["feasible", "reason", "detect_range_m", "closing_speed_mps", "required_range_m"]
+                   "frac_avoiding", "frac_holding", "n_detections", "tracker", "hindsight"]
+    feas_keys = ["feasible", "reason", "detect_range_m", "closing_speed_mps", "required_range_m", "feasible_jerk",
+                 "required_range_jerk_m"]
     with Path(path).open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["index", "kind", "detail", "target", "own_speed_mps", "closing_speed_nominal_mps", "policy",
@@ -817,8 +879,8 @@ def write_encounter_table(rows: list[dict], path: Path) -> None:
             for p in POLICIES:
                 m = r["results"][p]
                 w.writerow([r["index"], r["kind"], r["detail"], r["target"], f"{r['own_speed_mps']:.3f}",
-                            f"{r['closing_speed_nominal_mps']:.3f}", p, *[r["feasibility"][k] for k in feas_keys],
-                            *[m[k] for k in metric_keys]])
+                            f"{r['closing_speed_nominal_mps']:.3f}", p, *[r["feasibility"].get(k, "") for k in feas_keys],
+                            *[m.get(k, "") for k in metric_keys]])
 
 
 def write_plots(rows: list[dict], specs: Sequence[EncounterSpec], out: Path, cfg: EncounterConfig,
@@ -877,7 +939,9 @@ def write_plots(rows: list[dict], specs: Sequence[EncounterSpec], out: Path, cfg
     fig, ax = plt.subplots(figsize=(7, 5))
     vc = np.linspace(0, 8, 200)
     need = vc * g.latency_s + vc**2 / (2 * g.limits.max_accel_mps2) + vol.nmac_h_m
-    ax.plot(vc, need, "k-", lw=1.5, label="v t_lat + v^2/(2 a_max) + NMAC_h")
+    ax.plot(vc, need, "k-", lw=1.5, label="issue: v t_lat + v^2/(2 a_max) + NMAC_h")
+    ax.plot(vc, need + vc * g.limits.max_accel_mps2 / (2 * g.limits.max_jerk_mps3), "k--", lw=1,
+            label="jerk-aware: + v a_max/(2 j_max)")
     det = [r for r in rows if math.isfinite(r["feasibility"]["detect_range_m"])]
     for ok, mk in ((False, "o"), (True, "x")):
         sub = [r for r in det if r["results"]["predictive"]["nmac"] == (not ok)]

@@ -107,7 +107,10 @@ class PredictiveConfig(_Strict):
 
     vertical_prediction: bool = Field(False, description="use the predicted climb of the intruder (else its height now)")
     vertical_prediction_confirmed: bool = Field(
-        False, description="use the predicted climb of confirmed tracks (young ones' climb rates are spurious)"
+        False,
+        description="use the predicted climb of confirmed tracks (young ones' climb rates are spurious). It fixed a "
+        "climbing intruder held at its height below the field of view being re-met on the hand-back, but off by "
+        "default: with the four options below on, 43 envelope NMACs against 37 off (1000 encounters, seed 7)",
     )
     use_tentative_tracks: bool = Field(
         True, description="also avoid tentative tracks: 0.2 s earlier, at the price of the odd clutter-driven swerve"
@@ -185,6 +188,20 @@ class PredictiveConfig(_Strict):
         "they matter, s",
     )
     close_memory_range_m: float = Field(8.0, ge=0, description="see close_memory_s, m (3-D at the last estimate)")
+    velocity_window_s: float = Field(
+        0.0, ge=0, le=5.0,
+        description="young-track velocity: a constant-velocity least-squares fit to the track's own position "
+        "estimates at its detection times over this window replaces the tracker's velocity when it is the more "
+        "certain one (0: off). The factor-graph tracker's constant-jerk state leaves a young track's velocity "
+        "loose (sigma 0.6-0.9 m/s for its first 1-2 s) and it jumps by ~1 m/s from scan to scan, which flipped "
+        "head-on escapes from side to side, s",
+    )
+    velocity_fit_accel_mps2: float = Field(
+        1.0, ge=0,
+        description="model error of that fit: an intruder accelerating at this much makes the window's velocity lag "
+        "by accel x span / 2, added to its sigma (so a mature track's velocity, which follows turns, is kept), m/s^2",
+    )
+    velocity_fit_min_span_s: float = Field(0.3, gt=0, description="shortest span of detections for the fit, s")
     cpa_handback: bool = Field(
         True,
         description="while avoiding, the conflict lasts exactly until the closest approach (along the nominal "
@@ -192,6 +209,23 @@ class PredictiveConfig(_Strict):
     )
     sigma_scale_confirmed: float | None = Field(
         None, ge=0, description="sigma_scale for confirmed tracks (None: sigma_scale for all tracks)"
+    )
+    best_effort_sigma_factor: float = Field(
+        1.0, ge=0, le=1.0,
+        description="best effort: share of the sigma shrink applied to the NMAC margins that rank the candidates "
+        "(1: the full k sigma of the well-clear probe). 0 lets climbs and descents rank (a 2 m shrink on the 1 m "
+        "vertical NMAC half-height makes them look useless), meant with the velocity fit and the turning "
+        "hypotheses; together they did not reduce NMACs (seeds 3, 7, 11), so 1 stays the default",
+    )
+    manoeuvre_turn_rate_radps: float = Field(
+        0.0, ge=0, le=2.0,
+        description="best effort: the NMAC margin that ranks the candidates is the worst over the predicted path "
+        "and that path bent by a turn at +-this rate from now (an intruder may manoeuvre; 0: straight only), rad/s",
+    )
+    manoeuvre_probe_turn_rate_radps: float = Field(
+        0.0, ge=0, le=2.0,
+        description="the same turning hypotheses in the well-clear probe itself (conflict detection and the choice "
+        "among conflict-free candidates; 0: straight paths only), rad/s",
     )
     best_effort_margin_cap: float | None = Field(
         1.0, description="best effort: NMAC margins above this count alike (then the cost decides; None: no cap)"

@@ -130,9 +130,16 @@ def _shape_channels(v: np.ndarray, a: np.ndarray, target: np.ndarray, a_max: flo
     # a 5 m/s^3 vertical reversal on to the vehicle with overshoot (5.2 m/s^3 measured).
     if abs(float(da[2])) > j_z * dt_s:
         da = da * (j_z * dt_s / abs(float(da[2])))
+    # The 3-D jerk limit cuts the horizontal part first: the vertical braking was planned with its share j_z, and
+    # a proportional cut left the climb rate overshooting its target (and the 1.5 m/s limit, which the autopilot
+    # then stops at abruptly: 6 m/s^3 on the vehicle). The horizontal gets what is left, never less than the j_h
+    # its own braking is planned with.
     dn = float(np.linalg.norm(da))
     if dn > j_max * dt_s:
-        da *= j_max * dt_s / dn
+        h_room = np.sqrt(max((j_max * dt_s) ** 2 - float(da[2]) ** 2, 0.0))
+        nh_da = float(np.hypot(da[0], da[1]))
+        if nh_da > h_room:
+            da[:2] *= h_room / nh_da
     a = a + da
     return v + a * dt_s, a
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import enum
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -29,7 +29,7 @@ from hw.errors import RecordError, SaaError
 from saa_guidance.config import GuidanceConfig
 from saa_guidance.follower import CommandShaper, PathFollower, clip_velocity
 from saa_guidance.potential_field import repulsion_velocity
-from saa_guidance.predictive import choose_velocity, probe_path_margin
+from saa_guidance.predictive import choose_velocity, fit_velocity, probe_path_margin
 from saa_guidance.spline import CubicSplineTrajectory
 from saa_perception.types import TrackEstimate
 
@@ -108,9 +108,14 @@ class Guidance:
         self._off_path = False  # after avoiding, until back within return_tolerance_m
         self._clock_s = 0.0
         self.last_choice = None  # the last predictive search result (for logs)
+        self.last_tracks: list[TrackEstimate] = []
+        # (t_ns, position m, velocity m/s, nominal m/s, previous command m/s, actuation latency s) of the last probe
+        self.last_probe: tuple | None = None  # what the predictive policy last avoided (memory, velocity fits)
         self._hits: dict[int, tuple[int, int]] = {}  # track id -> (last detection time, detections seen)
         # last estimate of each confirmed track seen and how long it is remembered, s (predictive track memory)
         self._memory: dict[int, tuple[TrackEstimate, float]] = {}
+        # track id -> [(detection time ns, position estimate at it)] over PredictiveConfig.velocity_window_s
+        self._pos_hist: dict[int, list[tuple[int, np.ndarray]]] = {}
         self._escape = False  # this step's command bypasses the guidance-side shaping (emergency escape)
         self._lead_gain = 0.0  # share of PredictiveConfig.autopilot_lead_s applied (faded in/out while avoiding)
 
@@ -154,6 +159,7 @@ class Guidance:
         self._escape = False
         if cfg.policy == "predictive":
             active = self._remember(t_ns, active, p)
+            self.last_tracks = active
             v_target, reason = self._predictive(t_ns, dt, p, v, active)
         else:
             self.tau_s += dt
@@ -212,6 +218,8 @@ class Guidance:
             self._hits = {i: h for i, h in self._hits.items() if i in live}
             tracks = [tr for tr in tracks if tr.confirmed or self._hits[tr.track_id][1] >= pc.tentative_min_hits
                       or close(tr, pc.reflex_range_m)]
+        if pc.velocity_window_s > 0.0:
+            tracks = self._fit_velocities(tracks)
         mem_s = pc.track_memory_s
         if mem_s <= 0.0:
             return tracks
@@ -222,6 +230,44 @@ class Guidance:
         now_ids = {tr.track_id for tr in tracks}
         self._memory = {i: (tr, m) for i, (tr, m) in self._memory.items() if (t_ns - tr.t_ns) * 1e-9 <= m}
         return tracks + [tr for i, (tr, _) in self._memory.items() if i not in now_ids]
+
+    def _fit_velocities(self, tracks: list[TrackEstimate]) -> list[TrackEstimate]:
+        """Each track, with its velocity replaced by a constant-velocity least-squares fit to its own position
+        estimates at its detection times (the last ``velocity_window_s``) when that fit is the more certain.
+
+        The fit's per-axis variance is the position variance over the spread of the sample times plus the lag of a
+        window fitted to an intruder accelerating at ``velocity_fit_accel_mps2`` ((a span / 2)^2), so it wins for a
+        young track, whose tracker velocity is loose and jumps from scan to scan, and loses for a mature one. A
+        replaced track predicts at constant velocity (no sampled predictions) with the fit's velocity covariance.
+        Coasting outputs (no detection at the track time) add no sample: they only extrapolate the tracker's velocity.
+        """
+        pc = self.cfg.predictive
+        win_ns = int(pc.velocity_window_s * 1e9)
+        live = set()
+        out = []
+        for tr in tracks:
+            live.add(tr.track_id)
+            h = self._pos_hist.setdefault(tr.track_id, [])
+            if tr.t_last_detection_ns == tr.t_ns and (not h or h[-1][0] != tr.t_ns):
+                h.append((tr.t_ns, tr.position_m.copy()))
+            while h and tr.t_ns - h[0][0] > win_ns:
+                h.pop(0)
+            if len(h) < 3 or (h[-1][0] - h[0][0]) * 1e-9 < pc.velocity_fit_min_span_s:
+                out.append(tr)
+                continue
+            vel, var_v = fit_velocity([(ti - h[-1][0]) * 1e-9 for ti, _ in h], [pi for _, pi in h],
+                                      np.diag(tr.cov_pv)[:3], pc.velocity_fit_accel_mps2)
+            w_tr = np.linalg.eigvalsh(tr.cov_pv[3:5, 3:5])[-1]
+            if float(var_v[:2].max()) >= float(w_tr):
+                out.append(tr)
+                continue
+            # The fit's velocity extrapolated from the track's present position (which is the tracker's, at t_ns).
+            cov = np.zeros((6, 6))
+            cov[:3, :3] = tr.cov_pv[:3, :3]
+            cov[3:, 3:] = np.diag(var_v)
+            out.append(replace(tr, velocity_mps=vel, cov_pv=cov, acceleration_mps2=np.zeros(3), predictions=()))
+        self._pos_hist = {i: h for i, h in self._pos_hist.items() if i in live}
+        return out
 
     def _cpa_pending(self, t_ns: int, p: np.ndarray, v_own: np.ndarray, tracks: Sequence[TrackEstimate],
                      miss_m: float) -> bool:
@@ -345,11 +391,14 @@ class Guidance:
             avoiding = self._mode == Reason.AVOIDING
             # The previous choice (not the shaped command) anchors the jerk and commitment terms.
             prev = self.last_choice.velocity_mps if (avoiding and self.last_choice is not None) else self.shaper.v
+            lat = self._actuation_latency_s(t_ns, tracks)
+            v_search = clip_velocity(v_d, cfg.limits) if avoiding else v_nom
             choice = choose_velocity(
-                t_ns, p, v, clip_velocity(v_d, cfg.limits) if avoiding else v_nom, prev, tracks,
-                self._actuation_latency_s(t_ns, tracks), cfg.limits, cfg.volumes, cfg.predictive,
+                t_ns, p, v, v_search, prev, tracks, lat, cfg.limits, cfg.volumes, cfg.predictive,
                 search_always=avoiding, path_ref=(p_d, v_d),
             )
+            # The probe's inputs, for logs and the battery's hindsight check (eval.encounters).
+            self.last_probe = (t_ns, p.copy(), np.array(v, dtype=np.float64), v_search, np.array(prev), lat)
             conflict = choice.nominal_conflict
         if choice is not None or not self._mode == Reason.AVOIDING:
             self.last_choice = choice

@@ -27,6 +27,14 @@ the current command). If none qualifies (common at LIDAR ranges: the intruder is
 best effort: the candidate maximising its worst NMAC-cylinder margin (with uncertainty) plus 0.2 x its mean margin,
 plus ``best_effort_wc_weight`` x its mean well-clear intrusion (negative part of the well-clear margin), minus
 ``best_effort_cost_weight`` x J, minus ``commit_weight`` x |v - v_prev|^2 so that it does not flip sides.
+
+Manoeuvres and uncertainty (session 4). The intruder may turn: with ``manoeuvre_probe_turn_rate_radps`` (well-clear
+probe) and ``manoeuvre_turn_rate_radps`` (best-effort NMAC ranking) each track also contributes its predicted path
+bent by a coordinated turn at +-w from now, and a candidate must hold against all three. The best-effort NMAC
+margin uses ``best_effort_sigma_factor`` x the sigma shrink (0 by default: the shrink, up to 2 m, exceeded the 1 m
+NMAC half-height and hid every vertical escape). A young track's loose, jumping velocity is replaced upstream by a
+constant-velocity fit to its own positions (``Guidance``, ``PredictiveConfig.velocity_window_s``; see
+:func:`fit_velocity`).
 """
 
 from __future__ import annotations
@@ -44,6 +52,7 @@ __all__ = [
     "candidate_cost",
     "candidate_velocities",
     "choose_velocity",
+    "fit_velocity",
     "ownship_positions",
     "probe_margins",
     "probe_path_margin",
@@ -91,6 +100,29 @@ def track_path(track: TrackEstimate, dts_s: np.ndarray) -> tuple[np.ndarray, np.
     p = p + extra[:, None] * track.predictions[-1].velocity_mps
     c = c + (extra**2)[:, None, None] * track.cov_pv[3:, 3:]
     return p, c
+
+
+def fit_velocity(t_s, positions_m, pos_var_m2, accel_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Constant-velocity least-squares fit to positions (n, 3) m at times ``t_s`` (n,) s: velocity (3,) m/s and its
+    per-axis variance (3,) (m/s)^2.
+
+    The variance is the position variance (the larger of ``pos_var_m2`` (3,) and the fit's residual variance) over
+    the spread of the times, plus the lag of a window fitted to a target accelerating at ``accel_mps2``: a CV fit over
+    a span T lags such a target's velocity by about accel T / 2.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    P = np.asarray(positions_m, dtype=np.float64)
+    if t.ndim != 1 or P.shape != (len(t), 3) or len(t) < 3:
+        raise ValueError(f"fit_velocity: need n >= 3 times (n,) and positions (n, 3), got {t.shape} / {P.shape}")
+    tc = t - t.mean()
+    stt = float(tc @ tc)
+    if stt <= 0.0:
+        raise ValueError("fit_velocity: the sample times must not all be equal")
+    d = P - P.mean(axis=0)
+    vel = (tc @ d) / stt
+    res = d - tc[:, None] * vel[None]
+    var_p = np.maximum(np.asarray(pos_var_m2, dtype=np.float64), np.sum(res**2, axis=0) / max(len(t) - 2, 1))
+    return vel, var_p / stt + (0.5 * accel_mps2 * (t.max() - t.min())) ** 2
 
 
 def ownship_positions(
@@ -197,10 +229,37 @@ def relative_worst(margins: np.ndarray, now: np.ndarray | float = 0.0) -> np.nda
     return margins.min(axis=1) - floor
 
 
+def _turn_hypotheses(mu: np.ndarray, sh: np.ndarray, sv: np.ndarray, tracks: Sequence[TrackEstimate], t_ns: int,
+                     taus_s: np.ndarray, turn_rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The bands plus, per track, its predicted path bent by a constant turn at +-``turn_rate`` (rad/s) from now.
+
+    Each hypothesis adds to the tracker's own prediction the difference between a coordinated turn and the straight
+    line at the track's horizontal velocity: x(tau) = (v_x sin(w tau) - v_y (1 - cos(w tau))) / w, likewise y. Only
+    tracks of the ``inflate`` bands (one per track, in order) are bent.
+    """
+    if turn_rate <= 0.0 or len(mu) != len(tracks):
+        return mu, sh, sv
+    mus, shs, svs = [mu], [sh], [sv]
+    for i, tr in enumerate(tracks):
+        age = max((t_ns - tr.t_ns) * 1e-9, 0.0)
+        tt = taus_s + age
+        vx, vy = float(tr.velocity_mps[0]), float(tr.velocity_mps[1])
+        for w in (turn_rate, -turn_rate):
+            sn, cs = np.sin(w * tt), 1.0 - np.cos(w * tt)
+            dx = (vx * sn - vy * cs) / w - vx * tt
+            dy = (vy * sn + vx * cs) / w - vy * tt
+            mus.append((mu[i] + np.stack([dx, dy, np.zeros_like(tt)], axis=1))[None])
+            shs.append(sh[i][None])
+            svs.append(sv[i][None])
+    return np.concatenate(mus), np.concatenate(shs), np.concatenate(svs)
+
+
 def _separations(own: np.ndarray, tracks: Sequence[TrackEstimate], t_ns: int, taus_s: np.ndarray,
-                 cfg: PredictiveConfig):
-    """Horizontal (K, N, T) and vertical (K, N, T) predicted distances (m) and the sigma terms (N, T) of N tracks."""
+                 cfg: PredictiveConfig, turn_rate: float = 0.0):
+    """Horizontal (K, N, T) and vertical (K, N, T) predicted distances (m) and the sigma terms (N, T) of N intruder
+    hypotheses (one per track, plus two turning ones per track with ``turn_rate`` > 0, rad/s)."""
     mu, sh, sv = _intruder_bands(tracks, t_ns, taus_s, cfg)
+    mu, sh, sv = _turn_hypotheses(mu, sh, sv, tracks, t_ns, taus_s, turn_rate)
     diff = own[:, None, :, :] - mu[None]  # (K, N, T, 3)
     return np.hypot(diff[..., 0], diff[..., 1]), np.abs(diff[..., 2]), sh, sv
 
@@ -301,8 +360,9 @@ def choose_velocity(
         return AvoidanceChoice(v_nom.copy(), float("inf"), True, False, float("inf"), 0)
     sep_now = _separations(np.asarray(p_m, dtype=np.float64)[None, None], tracks, t_ns, np.zeros(1), cfg)
     now = float(_margin(*sep_now, *wc)[0, 0])  # the present geometry: the floor when already inside well clear
-    nominal_margin = float(relative_worst(_margin(*_separations(own0[:, after], tracks, t_ns, taus[after], cfg), *wc),
-                                          now)[0])
+    w_probe = cfg.manoeuvre_probe_turn_rate_radps
+    nominal_margin = float(relative_worst(_margin(*_separations(own0[:, after], tracks, t_ns, taus[after], cfg,
+                                                                w_probe), *wc), now)[0])
     if nominal_margin >= 0.0 and not search_always:
         return AvoidanceChoice(v_nom.copy(), nominal_margin, True, False, nominal_margin, 0)
     cand = candidate_velocities(v_nom, v_cmd_prev_mps, limits, cfg)
@@ -318,7 +378,7 @@ def choose_velocity(
         across = v_nom - float(v_nom @ u) * u  # keep the nominal's cross-track (path-keeping) part
         cand = np.vstack([cand, along[:, None] * u + across])
     own = ownship_positions(p_m, v_mps, cand, taus, commit, a_h, a_z)
-    dh, dv, sh, sv = _separations(own[:, after], tracks, t_ns, taus[after], cfg)
+    dh, dv, sh, sv = _separations(own[:, after], tracks, t_ns, taus[after], cfg, w_probe)
     cost = candidate_cost(cand, v_nom, v_cmd_prev_mps, cfg)
     if path_ref is not None and cfg.offset_weight > 0.0:
         q0 = np.asarray(path_ref[0], dtype=np.float64)
@@ -337,7 +397,14 @@ def choose_velocity(
     # No candidate avoids a deeper intrusion: keep the NMAC cylinder (with uncertainty) as far off as possible, the
     # mean margin over the look-ahead breaking ties (a candidate that gets out sooner), plus a share of the cost so
     # that the choice stays steady from step to step.
-    m_n = _margin(dh, dv, sh, sv, volumes.nmac_h_m, volumes.nmac_v_m, True)
+    f = cfg.best_effort_sigma_factor
+    if cfg.manoeuvre_turn_rate_radps > 0.0:
+        # The NMAC margin must hold whichever way the intruder turns (worst over the straight and turning paths).
+        dh_t, dv_t, sh_t, sv_t = _separations(own[:, after], tracks, t_ns, taus[after], cfg,
+                                              cfg.manoeuvre_turn_rate_radps)
+        m_n = _margin(dh_t, dv_t, f * sh_t, f * sv_t, volumes.nmac_h_m, volumes.nmac_v_m, True)
+    else:
+        m_n = _margin(dh, dv, f * sh, f * sv, volumes.nmac_h_m, volumes.nmac_v_m, True)
     worst_n = m_n.min(axis=1)
     if cfg.best_effort_margin_cap is not None:
         # Beyond the cap every candidate is safe enough: the cost, not the margin, should then pick (else the

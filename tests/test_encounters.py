@@ -61,6 +61,9 @@ def test_feasibility_follows_the_kinematic_definition():
     assert f["feasible"] and f["reason"] == "ok"
     assert f["closing_speed_mps"] == pytest.approx(1.0, abs=1e-6)
     assert f["required_range_m"] == pytest.approx(1.0 * 0.5 + 1.0 / 5.0 + 2.0)
+    # the jerk-aware envelope beside it: the jerk ramp's lag v_c a_max / (2 j_max) = 1 x 2.5 / 10 m more
+    assert f["required_range_jerk_m"] == pytest.approx(f["required_range_m"] + 0.25)
+    assert f["feasible_jerk"] == (f["detect_range_m"] >= f["required_range_jerk_m"])
     assert 4.0 < f["detect_range_m"] < 7.0  # co-altitude Phantom: only the +-1 deg beams reach it
     fast = own + np.c_[np.linspace(60, -60, 201), np.zeros(201), np.zeros(201)]  # closing at 6 m/s
     f = feasibility(own, fast, "phantom4", 0.1, g, 3)
@@ -97,8 +100,11 @@ def test_all_policies_share_one_encounter_and_the_aggregate_keeps_every_encounte
     assert [r["index"] for r in rows] == [0, 1]
     assert rows[1]["feasibility"]["feasible"] is False  # 5.5 m/s head-on: too late for a 4-6 m LIDAR
     metrics, report = aggregate(rows)
-    assert set(metrics) == {"policies", "encounters", "feasible"}
+    # the keys plus the labelled jerk-aware envelope count
+    assert set(metrics) == {"policies", "encounters", "feasible", "feasible_jerk_aware"}
     assert (metrics["encounters"], metrics["feasible"]) == (2, 1)
+    assert metrics["feasible_jerk_aware"] <= metrics["feasible"]  # the jerk-aware envelope is the stricter one
+    assert report["feasible_jerk_aware"]["encounters"] == metrics["feasible_jerk_aware"]
     keys = {"nmac_rate", "lowc_rate", "risk_ratio_nmac", "min_sep_p5_m", "max_dev_p95_m", "return_time_p95_s",
             "peak_jerk_p95_mps3"}
     assert set(metrics["policies"]) == set(POLICIES)
@@ -109,6 +115,12 @@ def test_all_policies_share_one_encounter_and_the_aggregate_keeps_every_encounte
     assert m["risk_ratio_nmac"] == pytest.approx(m["nmac_rate"] / metrics["policies"]["none"]["nmac_rate"])
     assert report["feasible"]["encounters"] == 1 and report["infeasible"]["encounters"] == 1
     assert report["feasible"]["predictive"]["nmac_count"] == 0
+    # every predictive NMAC gets a hindsight label, the others none
+    for r in rows:
+        pr = r["results"]["predictive"]
+        assert (pr["hindsight"] in ("avoidable", "unavoidable", "never tracked")) == pr["nmac"]
+    hs = report["all"]["predictive"]["nmac_hindsight"]
+    assert sum(hs.values()) == report["all"]["predictive"]["nmac_count"]
 
 
 def test_ray_is_optional_and_says_so_in_one_line(monkeypatch):
@@ -180,7 +192,8 @@ def test_saa_eval_command_writes_metrics_report_and_plots(tmp_path):
                                    "--examples", "1"])
     assert res.exit_code == 0, res.output
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["encounters"] == 3 and set(metrics) == {"policies", "encounters", "feasible"}
+    assert metrics["encounters"] == 3
+    assert set(metrics) == {"policies", "encounters", "feasible", "feasible_jerk_aware"}
     for f in ("report.json", "encounters.csv", "config.yaml", "separation_hist.png", "examples.png",
               "feasibility_envelope.png"):
         assert (out / f).is_file(), f
@@ -258,3 +271,21 @@ def test_return_time_is_the_longest_excursion_not_first_to_last_exit():
     own[(t >= 15.5) & (t < 16.0), 1] = 0.7  # settling: 0.5 s back on the path, out again for 0.5 s
     m = _metrics(spec, own, z, z, z, ["following"] * len(t), mission, GuidanceConfig(), cfg)
     assert m["return_time_s"] == pytest.approx(6.0, abs=1e-9)
+
+
+def test_hindsight_margin_tells_an_avoidable_probe_from_one_that_came_too_late():
+    from eval.encounters import hindsight_best_margin
+
+    g = GuidanceConfig()
+    p, v = np.array([0.0, 0.0, 10.0]), np.array([2.0, 0.0, 0.0])
+    probe = (0, p, v, v.copy(), v.copy(), 0.5)
+    t = np.arange(100)[:, None] * 0.1
+    # an intruder hovering 1.5 m ahead: inside NMAC before any command can act, whatever the guidance picks
+    close = np.tile([1.5, 0.0, 10.0], (100, 1))
+    assert hindsight_best_margin(g, probe, close, 0.1) < 0.0
+    # the same intruder 12 m ahead: stopping or stepping aside keeps it outside NMAC (the nominal would not)
+    far = np.tile([12.0, 0.0, 10.0], (100, 1))
+    assert hindsight_best_margin(g, probe, far, 0.1) > 0.0
+    # a head-on at 6 m/s closing from 8 m: the jerk ramp and latency leave no escape
+    head_on = np.array([8.0, 0.0, 10.0]) + t * np.array([-4.0, 0.0, 0.0])
+    assert hindsight_best_margin(g, probe, head_on, 0.1) < 0.0

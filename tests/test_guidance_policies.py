@@ -240,7 +240,9 @@ def _head_on(pred: dict, closing_mps=5.0, t_end_s=4.0):
         out = g.step(t_ns, NavState(t_ns, p, v), [_track(q, qv, t_ns)], t_ns)
         v = out.velocity_enu_mps
         p, q = p + v * 0.1, q + qv * 0.1
-        log.append((out.reason, v.copy(), float(np.hypot(*(q - p)[:2])), g.last_choice))
+        # NMAC needs both: inside 2 m horizontally and 1 m vertically (a climb over the intruder avoids it too)
+        nmac = float(np.hypot(*(q - p)[:2])) < 2.0 and abs(float(q[2] - p[2])) < 1.0
+        log.append((out.reason, v.copy(), nmac, g.last_choice))
     return log
 
 
@@ -255,7 +257,7 @@ def test_escape_bypasses_the_command_shaping_on_a_fast_head_on():
     assert dv0 > 0.3  # the escape velocity goes out at once (the autopilot's own limits shape it)
     np.testing.assert_allclose(escape[0][1], c0.velocity_mps)
     assert np.linalg.norm(shaped[0][1] - np.array([2.0, 0, 0])) < 0.05 + 1e-9  # shaped: j dt^2 / 2 = 0.025 m/s
-    assert min(h for *_, h, _ in escape) >= 2.0 and min(h for *_, h, _ in shaped) >= 2.0  # no NMAC either way
+    assert not any(n for *_, n, _ in escape) and not any(n for *_, n, _ in shaped)  # no NMAC either way
 
 
 def test_the_lead_makes_the_autopilot_fly_the_shaped_reference_sooner_within_the_jerk_limit():
@@ -309,3 +311,96 @@ def test_the_shaper_gives_a_level_escape_the_whole_acceleration_and_shares_it_wi
             assert np.abs(a[:, 2]).max() > 0.99
         else:
             assert np.linalg.norm(a[:, :2], axis=1).max() > 2.49
+
+
+def test_fit_velocity_recovers_a_constant_velocity_and_counts_the_lag_of_an_accelerating_target():
+    from saa_guidance.predictive import fit_velocity
+
+    t = np.arange(6) * 0.1
+    v_true = np.array([-2.5, 0.4, 0.0])
+    P = np.array([1.0, 2.0, 10.0]) + t[:, None] * v_true
+    vel, var = fit_velocity(t, P, np.full(3, 0.01), 0.0)
+    assert np.allclose(vel, v_true, atol=1e-9)
+    # no residual: the position variance over sum((t - mean)^2) = 0.01 / 0.175
+    assert np.allclose(var, 0.01 / 0.175)
+    _, var_a = fit_velocity(t, P, np.full(3, 0.01), 1.0)
+    assert np.allclose(var_a - var, (0.5 * 1.0 * 0.5) ** 2)  # accel x span / 2 of lag, squared
+    with pytest.raises(ValueError, match="n >= 3"):
+        fit_velocity(t[:2], P[:2], np.full(3, 0.01), 1.0)
+    with pytest.raises(ValueError, match="not all be equal"):
+        fit_velocity(np.zeros(3), P[:3], np.full(3, 0.01), 1.0)
+
+
+def test_a_young_tracks_jumping_velocity_is_replaced_by_the_fit_of_its_positions_a_mature_one_is_kept():
+    # A head-on intruder at -2.5 m/s whose young-track velocity estimate jumps +-1 m/s sideways from scan to scan
+    # (sigma 0.7 m/s, like the factor-graph tracker's first seconds): the probe sees the fitted velocity instead.
+    g = _straight_guidance({"velocity_window_s": 1.0})
+    p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
+    q0 = np.array([14.0, 0.3, 10.0])
+    for k in range(8):
+        t = k * S // 10
+        q = q0 + np.array([-2.5, 0.0, 0.0]) * k * 0.1
+        jump = np.array([-2.5, 1.0 if k % 2 else -1.0, 0.4])
+        tr = _track(q, jump, t, sigma_p=0.1, sigma_v=0.7)
+        g.step(t, NavState(t, p + v * k * 0.1, v), [tr], t)
+    used = g.last_tracks[0]
+    assert np.allclose(used.velocity_mps, [-2.5, 0.0, 0.0], atol=1e-6)
+    assert used.predictions == ()  # predicted at constant velocity from the fit
+    assert np.diag(used.cov_pv)[3] < 0.7**2
+    # a mature track (sigma 0.1 m/s) keeps the tracker's velocity and predictions
+    g2 = _straight_guidance({"velocity_window_s": 1.0})
+    for k in range(8):
+        t = k * S // 10
+        q = q0 + np.array([-2.5, 0.0, 0.0]) * k * 0.1
+        tr = _track(q, [-2.4, 0.1, 0.0], t, sigma_p=0.1, sigma_v=0.1)
+        g2.step(t, NavState(t, p + v * k * 0.1, v), [tr], t)
+    assert np.allclose(g2.last_tracks[0].velocity_mps, [-2.4, 0.1, 0.0])
+    assert len(g2.last_tracks[0].predictions) == 4
+    # velocity_window_s 0 (the default): the tracker's velocity as it is
+    g3 = _straight_guidance({})
+    for k in range(8):
+        t = k * S // 10
+        q = q0 + np.array([-2.5, 0.0, 0.0]) * k * 0.1
+        tr = _track(q, [-2.5, 1.0 if k % 2 else -1.0, 0.4], t, sigma_p=0.1, sigma_v=0.7)
+        g3.step(t, NavState(t, p + v * k * 0.1, v), [tr], t)
+    assert g3.last_tracks[0].velocity_mps[1] in (1.0, -1.0)
+
+
+def test_the_climb_rate_never_overshoots_when_a_horizontal_reversal_shares_the_jerk():
+    # Escapes that reverse horizontally while changing the climb rate: the 3-D jerk limit used to cut the vertical
+    # braking in proportion and the climb rate overshot its target, past the 1.5 m/s limit (by 0.2 m/s here),
+    # where the autopilot stops it abruptly (6 m/s^3 on the vehicle in the battery). The horizontal part is cut first.
+    from saa_guidance.follower import CommandShaper
+
+    lim = GuidanceConfig().limits
+    _, _, _, j_z = lim.channel_limits()
+    s = CommandShaper(lim)
+    s.reset(np.array([-2.386, 2.303, -0.017]))
+    targets = [(0.25, 1.47, 0.0), (0.92, 0.79, 1.0), (-1.35, -0.47, 1.0), (-1.92, -1.2, 1.5), (0.19, 2.0, 1.5),
+               (-1.38, 1.8, 1.5)]
+    a_prev = s.a.copy()
+    for tgt in targets:
+        for _ in range(5):
+            s.step(np.array(tgt), 0.1)
+            assert abs(s.v[2]) <= lim.max_vertical_speed_mps + 1e-9
+            da = (s.a - a_prev) / 0.1
+            assert np.linalg.norm(da) <= lim.max_jerk_mps3 + 1e-6 and abs(da[2]) <= j_z + 1e-6
+            a_prev = s.a.copy()
+    assert s.v[2] == pytest.approx(1.5, abs=0.05)  # and it still gets there
+
+
+def test_turning_hypotheses_see_an_intruder_that_may_turn_into_the_ownship():
+    # Hovering ownship; an intruder 6.5 m east flying north at 2 m/s never comes closer than 6.5 m in a straight
+    # line, but turning left at 0.5 rad/s (radius 4 m) it crosses the ownship's position 4.4 s from now.
+    lim, vol = GuidanceConfig().limits, GuidanceConfig().volumes
+    tr = _track([6.5, -4.0 * np.sin(2.22), 10.0], [0.0, 2.0, 0.0], 0, horizons=())
+    p, v0 = np.array([0.0, 0.0, 10.0]), np.zeros(3)
+    for w, conflict in ((0.0, False), (0.5, True)):
+        cfg = GuidanceConfig.from_mapping({"predictive": {"manoeuvre_probe_turn_rate_radps": w}}).predictive
+        ch = choose_velocity(0, p, v0, v0, v0, [tr], 0.5, lim, vol, cfg)
+        assert ch.nominal_conflict is conflict, w
+        if conflict:  # the chosen velocity keeps well clear of the straight and both turning paths
+            taus = np.arange(0.0, cfg.lookahead_s + 1e-9, cfg.probe_dt_s)
+            a_h, j_h, a_z, _ = lim.channel_limits()
+            own = ownship_positions(p, v0, ch.velocity_mps[None], taus, 0.5 + 0.5 * a_h / j_h, a_h, a_z)
+            assert ch.feasible and probe_margins(own, [tr], 0, taus, vol, cfg).min() >= -1e-9
