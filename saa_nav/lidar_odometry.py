@@ -137,7 +137,7 @@ class PlaneReference:
     range most single-beam voxels are facades seen head-on, whose tube "normal" would be vertical.
     """
 
-    MIN_SPREAD = 0.05  # of the voxel: the points' second spread must exceed 5 cm in a 1 m voxel
+    MIN_SPREAD = 0.05  # of the voxel: the points' second spread must exceed 0.2 m in a 4 m voxel, 0.4 m in 8 m
 
     def __init__(self, points_world: np.ndarray, voxel_m: float, levels: int = 1) -> None:
         self.points_world = np.asarray(points_world, dtype=np.float64)
@@ -205,8 +205,9 @@ def registration_quality(
         else iter([reference])
     )
     p_all = source_lidar @ T_world_lidar[:3, :3].T + T_world_lidar[:3, 3]
-    # The finest level that gives enough matches is used alone: mixing levels weighed 8 m patches (0.3 m residual
-    # gate) like 2 m ones and cost accuracy on a city flight (ATE 0.47 -> 0.76 m over 40 s).
+    # The finest level that gives enough matches is used alone: matching each point at the finest level that
+    # explains it weighed 8 m patches (0.3 m residual gate) like 2 m ones and cost accuracy on a city flight (ATE
+    # 0.47 -> 0.53 m over 40 s; 0.76 m with two-dimensional support required at the fine level too).
     n_in = 0
     for f in levels:
         if f.size == 0:
