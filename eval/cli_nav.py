@@ -132,8 +132,9 @@ def bench_nav(
     """Fused vs KISS-ICP-only on the same scans: per-scan latency, throughput, ATE, and RSS growth over a long run.
 
     Both localizers see every record in the same order, interleaved, so that load from other processes hits both
-    alike. Latency of a scan = the time of the ``process`` call that completed it; throughput = scans per second of
-    all processing time (IMU handling included). The memory run feeds the fused localizer one continuous simulated
+    alike. Latency of a scan = the time of the ``process`` call that completed it (scan in to state out; the fused
+    mode's map maintenance for that scan runs in its next call, before the next registration); throughput = scans per
+    second of all processing time (IMU handling and map maintenance included). The memory run feeds the fused localizer one continuous simulated
     flight of ``--memory-minutes`` (generated while it runs, nothing stored: a looped recording would teleport the
     vehicle at every loop and measure re-initialisations instead of a flight).
     """
@@ -219,6 +220,11 @@ def bench_nav(
     _memory_run(console, config, memory_minutes, memory_seed)
 
 
+def _budget_text(loc) -> str:
+    b = loc.cfg.kiss.map_max_points
+    return "none" if b is None else f"{b} points"
+
+
 def _memory_run(console, config: Path | None, minutes: float, seed: int) -> None:
     """Resident-memory growth of the fused localizer over one continuous simulated flight (thesis rig, city)."""
     from tqdm import tqdm
@@ -263,7 +269,8 @@ def _memory_run(console, config: Path | None, minutes: float, seed: int) -> None
         f"memory: one continuous simulated flight of {last_s / 60:.1f} min ({n_scans} scans, seed {seed}) in "
         f"{wall:.0f} s wall; RSS after the first {warm_s:.0f} s {rss0:.1f} MB, at the end {rss1:.1f} MB, growth "
         f"{rss1 - rss0:+.1f} MB (target < 50 MB); max {max(v for _, v in samples):.1f} MB; "
-        f"re-initialisations {loc.reinitializations}"
+        f"re-initialisations {loc.reinitializations}; map trims to the point budget {loc.front.map_trims} "
+        f"(budget {_budget_text(loc)})"
     )
     console.print("RSS (min: MB): " + ", ".join(f"{m:.1f}: {v:.1f}" for m, v in samples))
 

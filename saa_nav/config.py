@@ -66,6 +66,16 @@ class KissSettings(_Strict):
     # short of the map and biases every LIDAR factor toward the IMU guess (after an IMU fault the error grew).
     guided_convergence_criterion: float = Field(1e-3, gt=0)
     guided_source_voxel_factor: float = Field(3.0, ge=1.5, description="source voxel / map voxel, confident guess")
+    # Fused mode only. KISS-ICP bounds its map by distance (max_range_m around the sensor), which bounds memory only
+    # while the poses are right: an estimate drifting along a featureless street lays the same facades into new
+    # voxels scan after scan (seed-11 city flight: 1.2 M points against 0.15-0.23 M with the true poses, and +105 MB
+    # of resident memory over 30 minutes). The fused map is therefore also bounded by a point count: when it would
+    # exceed map_max_points it is trimmed to the map_trim_fraction share of it nearest to the sensor (the part the
+    # next scans register against; a smeared map's near part is also the recent, self-consistent one).
+    map_max_points: int | None = Field(
+        500_000, gt=0, description="fused map point budget (2-3x a city map at 100 m; None: distance bound only)"
+    )
+    map_trim_fraction: float = Field(0.6, gt=0, lt=0.8, description="share of map_max_points kept by a trim")
 
     @model_validator(mode="after")
     def _ranges(self):

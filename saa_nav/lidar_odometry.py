@@ -282,6 +282,11 @@ class GuidedKissICP:
         self.local_map = get_voxel_hash_map(self.config)
         self.adaptive_threshold = get_threshold_estimator(self.config)
         self._get_threshold_estimator = get_threshold_estimator
+        # Upper bound on the map's point count: the last measured count plus every point offered since (KISS-ICP's
+        # map has no size query; reading it back costs ~18 ms per 400k points, so it is read only when this bound
+        # passes the budget).
+        self._map_points_bound = 0
+        self.map_trims = 0
 
     @property
     def map_empty(self) -> bool:
@@ -357,7 +362,27 @@ class GuidedKissICP:
         if update_threshold:
             deviation = np.linalg.inv(result.T_world_lidar_guess) @ np.asarray(T_world_lidar)
             self.adaptive_threshold.update_model_deviation(deviation)
-        self.local_map.update(result.frame_downsample, np.asarray(T_world_lidar, dtype=np.float64))
+        T = np.asarray(T_world_lidar, dtype=np.float64)
+        self.local_map.update(result.frame_downsample, T)
+        self._map_points_bound += int(result.frame_downsample.shape[0])
+        budget = self.settings.map_max_points
+        if budget is not None and self._map_points_bound > budget:
+            self._enforce_budget(T[:3, 3], budget)
+
+    def _enforce_budget(self, origin_world: np.ndarray, budget: int) -> None:
+        """Trim the map to ``map_trim_fraction * budget`` points nearest to ``origin_world`` (m) when it holds more
+        than 0.8 budget (so after any check the next one is at least 0.2 budget of new points away)."""
+        pts = np.asarray(self.local_map.point_cloud(), dtype=np.float64)
+        n = pts.shape[0]
+        if n > 0.8 * budget:
+            keep = int(self.settings.map_trim_fraction * budget)
+            d2 = np.sum((pts - origin_world) ** 2, axis=1)
+            nearest = np.argpartition(d2, keep)[:keep]
+            self.local_map.clear()
+            self.local_map.add_points(np.ascontiguousarray(pts[nearest]))
+            self.map_trims += 1
+            n = keep
+        self._map_points_bound = n
 
     def reset_threshold(self) -> None:
         """Forget the model-deviation statistics (after a re-initialisation the old ones mean nothing)."""
@@ -365,3 +390,11 @@ class GuidedKissICP:
 
     def clear_map(self) -> None:
         self.local_map.clear()
+        self._map_points_bound = 0
+
+    def replace_map(self, points_world: np.ndarray) -> None:
+        """Replace the map's content with ``points_world`` (N, 3) m (e.g. the old map re-levelled)."""
+        self.clear_map()
+        if points_world.size:
+            self.local_map.add_points(np.ascontiguousarray(points_world, dtype=np.float64))
+        self._map_points_bound = int(points_world.shape[0])

@@ -75,6 +75,9 @@ class Localizer:
         self._R_body_imu = R_bi
         self.skipped = SkipCounter()
         self.reinitializations = 0
+        # A fused scan's map maintenance (map update, plane features), run after its state is out: (registration,
+        # T_world_lidar, T_world_body). Done at the start of the next call, always before the next registration.
+        self._deferred_map: tuple | None = None
         self.health_monitor = HealthMonitor(self.cfg.health)
         self._last_scan_end_ns: int | None = None
         if mode == "lidar_only":
@@ -113,6 +116,8 @@ class Localizer:
     # ------------------------------------------------------------------ public API
     def process(self, record) -> list[NavStateEstimate]:
         """Consume one record; return the states it completed (per-scan, IMU-rate and keyframe states)."""
+        if self._deferred_map is not None:
+            self._flush_map()
         if isinstance(record, LidarScan):
             return self._on_scan_lidar_only(record) if self.mode == "lidar_only" else self._on_scan(record)
         if isinstance(record, ImuSample):
@@ -125,6 +130,7 @@ class Localizer:
         """End of input: process scans still waiting for IMU (with the last IMU measurement held)."""
         if self.mode == "lidar_only":
             return []
+        self._flush_map()
         out: list[NavStateEstimate] = []
         while self._pending:
             scan = self._pending.popleft()
@@ -288,6 +294,7 @@ class Localizer:
 
     def _scan_without_imu(self, scan: LidarScan) -> list[NavStateEstimate]:
         """A scan the IMU does not cover: LIDAR-only odometry inside the (re-)initialisation."""
+        self._flush_map()
         self.skipped.skip("lidar", "scans without IMU (LIDAR-only odometry)")
         self._pim = new_pim(self._params, *self._mi_bias)
         if self._phase == "collect":
@@ -297,6 +304,7 @@ class Localizer:
         return self._motion_init_step(scan)
 
     def _handle_scan(self, scan: LidarScan) -> list[NavStateEstimate]:
+        self._flush_map()  # two scans completed by one IMU sample: the first one's map first
         if self._phase == "collect":
             return self._initialize(scan)
         if self._phase == "motion_init":
@@ -507,9 +515,7 @@ class Localizer:
         self._level_R = rotation_between(g_est / mag, np.array([0.0, 0.0, -1.0]))
         Rc = self._level_R
         pts = np.asarray(self.front.local_map.point_cloud(), dtype=np.float64)
-        self.front.clear_map()
-        if pts.size:
-            self.front.local_map.add_points(np.ascontiguousarray(pts @ Rc.T))
+        self.front.replace_map(pts @ Rc.T)
         T_wb = self._apply_level(steps[-1][1])
         self._update_features(reg, T_wb)
         return T_wb, Rc @ sol[3 * n : 3 * n + 3]
@@ -598,9 +604,20 @@ class Localizer:
         if factor is not None:
             # Only accepted scans enter the map: a rejected one may carry a wrong pose (bad IMU or bad ICP), and a
             # map corrupted once would mislead every later registration, the re-initialisation's included.
-            self.front.integrate(reg, self._T_wb @ self.T_body_lidar)
-            self._update_features(reg, self._T_wb)
+            # The state is returned first and the map maintenance (~3 ms) runs at the start of the next call, as a
+            # real-time LIDAR-inertial odometry publishes before it updates its map: the next scan needs the map
+            # 100 ms later, the guidance needs the state now.
+            self._deferred_map = (reg, self._T_wb @ self.T_body_lidar, self._T_wb.copy())
         return out
+
+    def _flush_map(self) -> None:
+        """Run the deferred map maintenance of the last accepted scan (no-op when there is none)."""
+        if self._deferred_map is None:
+            return
+        reg, T_wl, T_wb = self._deferred_map
+        self._deferred_map = None
+        self.front.integrate(reg, T_wl)
+        self._update_features(reg, T_wb)
 
     def _gate(self, T_pred: np.ndarray, cov_pred: np.ndarray, T_icp: np.ndarray, cov_lidar: np.ndarray) -> float:
         """Mahalanobis^2 of the ICP pose against the IMU prediction (both in the body tangent at the prediction),

@@ -15,6 +15,7 @@ from saa_nav.initialization import analyse_window, rotation_from_gravity
 from saa_nav.lidar_odometry import (
     GuidedKissICP,
     PlaneReference,
+    RegistrationResult,
     plane_features,
     registration_quality,
     relative_timestamps,
@@ -353,3 +354,31 @@ def test_persistent_edge_of_gate_agreement_degrades_the_health():
     assert mon.inconsistent and mon.assess(t) == Health.DEGRADED
     mon.reset(t)  # a re-initialisation starts the window again
     assert not mon.inconsistent and mon.assess(t) == Health.OK
+
+
+def test_fused_map_is_held_to_its_point_budget_nearest_points_kept():
+    """A drifting estimate lays the same facade into new voxels scan after scan; KISS-ICP's distance bound does not
+    stop that (the drift stays inside max_range), the point budget does: the map never holds more than the budget
+    plus one scan, and a trim keeps the points nearest to the sensor."""
+    budget = 6000
+    front = GuidedKissICP(KissSettings(map_max_points=budget))
+    rng = np.random.default_rng(2)
+    facade = np.c_[rng.uniform(-30, 30, 3000), np.full(3000, 12.0), rng.uniform(0, 20, 3000)]
+    sizes = []
+    for k in range(40):
+        T = np.eye(4)
+        T[0, 3] = 0.7 * k  # along-track drift: the facade lands 0.7 m further each scan
+        reg = RegistrationResult(T, T, facade, facade, facade.shape[0])
+        front.integrate(reg, T, update_threshold=False)
+        sizes.append(front.local_map.point_cloud().shape[0])
+    assert front.map_trims >= 2
+    assert max(sizes) <= budget + facade.shape[0]
+    pts = front.local_map.point_cloud()
+    # the kept part is the near one: nothing left of the first scans' far end (x < -25 m + 0 drift)
+    assert np.min(pts[:, 0]) > -30.0 + 0.7 * 5
+    unbounded = GuidedKissICP(KissSettings(map_max_points=None))
+    for k in range(40):
+        T = np.eye(4)
+        T[0, 3] = 0.7 * k
+        unbounded.integrate(RegistrationResult(T, T, facade, facade, facade.shape[0]), T, update_threshold=False)
+    assert unbounded.local_map.point_cloud().shape[0] > 2 * budget and unbounded.map_trims == 0
