@@ -153,11 +153,73 @@ class PredictiveConfig(_Strict):
         "hovering intruder for ever; in-trail traffic at half the speed or more has its own speed-matched "
         "candidate)",
     )
+    progress_lag_s: float = Field(
+        0.0, ge=0,
+        description="the progress weight grows as 1 + (lag / this)^2 with the mission time lost in the present "
+        "avoidance (0: constant), s. Meant against waiting for ever in front of a hovering intruder at a large "
+        "offset_weight; off: with offset_weight 2 at 3 s it took dev p95 4.6 -> 5.5 m and return p95 12.7 -> 12.9 s "
+        "(with path_candidates 14.3 s) on the seed-3 battery",
+    )
     vertical_weight: float = Field(2.0, ge=0, description="extra weight on vertical deviation (altitude is mission)")
     offset_weight: float = Field(
+        0.5, ge=0,
+        description="weight of the candidate's mean squared predicted offset from the mission path line over the "
+        "look-ahead (backing away along it counts), per m^2 (the deviation the battery measures; 0: velocity cost "
+        "only, the default until session 4, when a small swerve ahead of a crossing intruder was cheaper than "
+        "letting it pass and the ownship ran ahead of it 10-15 m off the path). (150-encounter batteries, seeds 3 / 11: committed defaults dev p95 9.9 / 10.5 m, return p95 18.7 / 17.9 s, 8 / 7 envelope NMACs; potential field 9.6 / 7.7 m, 12.8 / 12.6 s): 0.5 with path_candidates: "
+        "7.2 / 8.0 m, 15.9 / 17.0 s, 4 / 8 NMACs; 1: 6.1 m, 15.8 s, 5 (seed 3); 2: 4.6 / 3.9 m, 12.7 / 13.3 s, "
+        "7 / 11 NMACs, and it waits for ever in front of a hovering intruder; 3: 4.3 m, 12.3 s, 9 (seed 3). The "
+        "price of 0.5: the constant-velocity candidates drift less when they side-step slowly, so slow encounters "
+        "creep (the hand-built hovering intruder is passed at 3.83 m instead of 4.15 m, a 1.3 m/s head-on keeps "
+        "the ownship 27 s off the path instead of 15 s)",
+    )
+    path_candidates: bool = Field(
+        True,
+        description="path-relative candidates beside the absolute heading grid: the path's feed-forward velocity "
+        "sped up (path_speed_scales), plus sidesteps across it and up/down (path_sidestep_mps) and moves back "
+        "towards the path at those speeds. Seed-3 battery: with offset_weight 0.5 7 -> 4 envelope NMACs "
+        "(dev p95 7.4 -> 7.3 m, return p95 15.6 -> 16.1 s); alone (offset_weight 0) 8 -> 6 NMACs but dev p95 "
+        "9.9 -> 10.7 m, return p95 18.7 -> 19.2 s",
+    )
+    path_speed_scales: tuple[float, ...] = Field(
+        (1.25, 1.5), description="path_candidates: the feed-forward velocity times these (clipped to the limits)"
+    )
+    path_sidestep_mps: tuple[float, ...] = Field(
+        (0.5, 1.0, 2.0), description="path_candidates: lateral, vertical and back-to-path speeds added to it, m/s"
+    )
+    path_offsets: bool = Field(
+        False,
+        description="offset planner first: candidates are the mission path shifted sideways / up or down by "
+        "offset_lateral_m x offset_vertical_m and flown at offset_speed_scales of the path speed (the ownship holds "
+        "the offset instead of drifting on a constant velocity); the least cost conflict-free one is flown, the "
+        "velocity search only runs when none is conflict-free. Off: on the seed-3 battery dev p95 9.7 m, return "
+        "p95 16.3 s, 7 envelope NMACs (committed defaults 9.9 m, 18.7 s, 8): it picks the nearest offset that is "
+        "conflict-free over the look-ahead, often the side a crossing intruder is heading to, and falls back to "
+        "best effort when that closes",
+    )
+    offset_lateral_m: tuple[float, ...] = Field(
+        (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0, 5.5, 6.0, 6.5, 7.0, 8.0, 10.0),
+        description="path_offsets: lateral offsets tried on either side, m",
+    )
+    offset_vertical_m: tuple[float, ...] = Field((0.0, 1.5, 2.5), description="path_offsets: up and down, m")
+    offset_speed_scales: tuple[float, ...] = Field(
+        (0.5, 1.0, 1.5),
+        description="path_offsets: along-path speed as a share of the path's (0 is left out: stopping in front of a "
+        "hovering intruder stays conflict-free over any look-ahead, and it waited there for ever)"
+    )
+    offset_cost_weight: float = Field(
+        1.0, ge=0, description="path_offsets: cost per m^2 of lateral offset (vertical: times vertical_weight^2)"
+    )
+    offset_margin: float = Field(
+        0.05, ge=0, description="path_offsets: an offset plan needs this well-clear margin (share of well clear)"
+    )
+    offset_gain_per_s: float = Field(1.0, gt=0, description="path_offsets: offset error to sideways speed, 1/s")
+    offset_max_speed_mps: float = Field(3.0, gt=0, description="path_offsets: sideways speed cap, m/s")
+    offset_deadband_m: float = Field(
         0.0, ge=0,
-        description="weight of the candidate's mean squared predicted offset from the mission path over the "
-        "look-ahead, per m^2 (the cross-track deviation the battery measures; 0: velocity cost only)",
+        description="offset_weight counts only the offset beyond this, m (0: all of it). Off: with offset_weight 2 "
+        "on the seed-3 battery 3 m gave dev p95 5.8 m, return p95 19.9 s, 10 envelope NMACs; 4 m 6.1 m, 19.0 s, 8 "
+        "(2 without a dead band: 4.6 m, 12.7 s, 7)",
     )
     clear_hold_s: float = Field(0.5, ge=0, description="conflict-free time before handing back to the mission, s")
     response_lag_s: float = Field(
@@ -255,6 +317,18 @@ class PredictiveConfig(_Strict):
     return_min_s: float = Field(2.0, gt=0, description="shortest return re-plan, s")
     return_max_s: float = Field(20.0, gt=0, description="longest return re-plan, s")
     return_speed_mps: float = Field(2.5, gt=0, description="average speed used to time the return spline, m/s")
+    return_timing: Literal["speed", "limits"] = Field(
+        "speed",
+        description="speed: the return spline lasts 2 e / return_speed_mps (e: the offset, m), stretched until its "
+        "acceleration is within return_accel_fraction of the limit; limits: the shortest duration from return_min_s "
+        "up whose peak acceleration and jerk stay within return_accel_fraction / return_jerk_fraction of the limits",
+    )
+    # return_timing "limits" measured on the seed-3 battery with offset_weight 2: return p95 12.7 -> 12.2 s, but
+    # the peak vehicle jerk reached 5.00 m/s^3 (4.94 with "speed"): off.
+    return_accel_fraction: float = Field(0.8, gt=0, le=1.0, description="share of max_accel_mps2 the return may use")
+    return_jerk_fraction: float = Field(
+        0.5, gt=0, le=1.0, description="return_timing=limits: share of max_jerk_mps3 the return spline's own jerk may use"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> PredictiveConfig:

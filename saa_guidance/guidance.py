@@ -118,6 +118,7 @@ class Guidance:
         self._pos_hist: dict[int, list[tuple[int, np.ndarray]]] = {}
         self._escape = False  # this step's command bypasses the guidance-side shaping (emergency escape)
         self._lead_gain = 0.0  # share of PredictiveConfig.autopilot_lead_s applied (faded in/out while avoiding)
+        self._lag0_s = 0.0  # clock minus mission clock when the present avoidance began (the lag it adds, s)
 
     # ------------------------------------------------------------------------------------------------- main
     def step(
@@ -330,8 +331,12 @@ class Guidance:
         cfg, pc = self.cfg, self.cfg.predictive
         self._project(p)
         e = self._distance_to_path(p)
-        T = float(np.clip(2.0 * e / pc.return_speed_mps, pc.return_min_s, pc.return_max_s))
         lim = cfg.limits
+        if pc.return_timing == "limits":
+            # The shortest re-plan the vehicle can fly comfortably: from the floor up in fine steps.
+            T, grow = pc.return_min_s, 1.1
+        else:
+            T, grow = float(np.clip(2.0 * e / pc.return_speed_mps, pc.return_min_s, pc.return_max_s)), 1.25
         while True:
             tau_join = min(self.tau_s + T, self.mission.t_end_s)
             p1, v1, _ = self.mission.sample(tau_join)
@@ -339,10 +344,14 @@ class Guidance:
             ts = np.linspace(0.0, T, 21)
             _, rv, ra = ret.sample(ts)
             ok = (np.linalg.norm(rv, axis=1).max() <= lim.max_speed_mps and
-                  np.linalg.norm(ra, axis=1).max() <= 0.8 * lim.max_accel_mps2)
+                  np.linalg.norm(ra, axis=1).max() <= pc.return_accel_fraction * lim.max_accel_mps2)
+            if ok and pc.return_timing == "limits":
+                # A cubic's jerk is constant (6 a3); a return that used the whole limit would leave the shaper and
+                # the follower's correction nothing.
+                ok = float(np.linalg.norm(ret.jerk(0.0))) <= pc.return_jerk_fraction * lim.max_jerk_mps3
             if ok or T >= pc.return_max_s:
                 break
-            T = min(T * 1.25, pc.return_max_s)
+            T = min(T * grow, pc.return_max_s)
         self._return, self._return_t0_s, self._tau_join_s = ret, self._clock_s, tau_join
         self._tau_at_return_s = self.tau_s
         self._mode = Reason.RETURNING
@@ -395,7 +404,8 @@ class Guidance:
             v_search = clip_velocity(v_d, cfg.limits) if avoiding else v_nom
             choice = choose_velocity(
                 t_ns, p, v, v_search, prev, tracks, lat, cfg.limits, cfg.volumes, cfg.predictive,
-                search_always=avoiding, path_ref=(p_d, v_d),
+                search_always=avoiding, path_ref=(p_d, v_d), v_pipeline_mps=self.shaper.v,
+                lag_s=max(self._clock_s - self.tau_s - self._lag0_s, 0.0) if avoiding else 0.0,
             )
             # The probe's inputs, for logs and the battery's hindsight check (eval.encounters).
             self.last_probe = (t_ns, p.copy(), np.array(v, dtype=np.float64), v_search, np.array(prev), lat)
@@ -406,6 +416,7 @@ class Guidance:
         if self._mode == Reason.FOLLOWING:
             if conflict:
                 self._mode, self._clear_s = Reason.AVOIDING, 0.0
+                self._lag0_s = self._clock_s - self.tau_s
                 self._escape = self._escaping(choice)
                 return choice.velocity_mps, Reason.AVOIDING
             if self._off_path:  # finishing the hand-back on the mission spline itself

@@ -17,10 +17,11 @@ well clear is already lost now, any tau where the intrusion gets deeper than it 
 Candidate motion. A commanded velocity only acts after the sensing-to-actuation latency plus the jerk ramp
 (t_c = latency + a_max / (2 j_max)); until then the ownship keeps its current velocity, after it the velocity moves in
 a straight line towards the candidate at a_max. Candidates: the nominal (mission) velocity, the previous choice,
-slowed copies of the nominal, hover, and ``n_headings`` x ``speed_fractions`` x ``vertical_speeds_mps`` samples. Among candidates whose margin stays >= 0 after
-t_c, the cheapest by::
+slowed copies of the nominal, hover, and ``n_headings`` x ``speed_fractions`` x ``vertical_speeds_mps`` samples (plus
+the path-relative ones). Among candidates whose margin stays >= 0 after t_c, the cheapest by::
 
-    J = |W (v - v_nom)|^2 + w_p max(0, |v_nom,h| - v . u_nom)^2 + w_j |v - v_cmd_prev|^2 ,   W = diag(1, 1, w_z)
+    J = |W (v - v_nom)|^2 + w_p max(0, |v_nom,h| - v . u_nom)^2 + w_j |v - v_cmd_prev|^2 + w_o mean_tau |off(tau)|^2
+    W = diag(1, 1, w_z), off = the predicted offset from the path line (and any distance back along it)
 
 is chosen (deviation, a progress term against trailing a slow intruder for ever, and a jerk proxy: the change from
 the current command). If none qualifies (common at LIDAR ranges: the intruder is often inside 4 m when first seen),
@@ -35,6 +36,14 @@ margin uses ``best_effort_sigma_factor`` x the sigma shrink (0 by default: the s
 NMAC half-height and hid every vertical escape). A young track's loose, jumping velocity is replaced upstream by a
 constant-velocity fit to its own positions (``Guidance``, ``PredictiveConfig.velocity_window_s``; see
 :func:`fit_velocity`).
+
+Deviation (session 5). ``offset_weight`` (0.5) adds to J the candidate's mean squared predicted offset from the
+mission path line over the look-ahead (backing away along the line counts as offset too): with the velocity cost
+alone a small swerve in front of a crossing intruder was cheaper than letting it pass, and the ownship then ran
+ahead of it, 10-15 m off the path. Path-relative candidates (:func:`path_candidates`, on) add the path velocity
+sped up, side-steps across it and moves back towards it to the absolute grid. Optional, off by default: an
+offset-path planner tried before the velocity search (:func:`offset_candidates`, ``path_offsets``), a progress
+weight growing with the mission time lost (``progress_lag_s``), a dead band on the offset cost.
 """
 
 from __future__ import annotations
@@ -53,7 +62,9 @@ __all__ = [
     "candidate_velocities",
     "choose_velocity",
     "fit_velocity",
+    "offset_candidates",
     "ownship_positions",
+    "path_candidates",
     "probe_margins",
     "probe_path_margin",
     "relative_worst",
@@ -77,6 +88,7 @@ class AvoidanceChoice:
     nominal_min_margin: float
     level: int = 0
     nominal_nmac_s: float = float("inf")  # best effort: first predicted NMAC (mean paths) on the nominal, s
+    offset: np.ndarray | None = None  # PredictiveConfig.path_offsets: the chosen (lateral m, vertical m, speed share)
 
 
 def track_path(track: TrackEstimate, dts_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -309,17 +321,154 @@ def candidate_velocities(v_nom_mps, v_cmd_prev_mps, limits: VehicleLimits, cfg: 
     return cand * scale[:, None]
 
 
-def candidate_cost(cand_mps: np.ndarray, v_nom_mps, v_cmd_prev_mps, cfg: PredictiveConfig) -> np.ndarray:
+def path_candidates(p_m, path_ref: tuple, limits: VehicleLimits, cfg: PredictiveConfig) -> np.ndarray:
+    """Path-relative candidate velocities (K, 3) m/s from the ownship at ``p_m`` (m) and ``path_ref`` (a point on the
+    mission path (m), the path's velocity there (m/s)).
+
+    The absolute grid has no velocity that holds an offset once the path is not along a grid heading, nor one that
+    moves back to the path at a chosen speed: here the path velocity v_d sped up (``path_speed_scales``), and v_d
+    plus ``path_sidestep_mps`` to either side across the path, up and down, and straight back towards the path.
+    """
+    q0 = np.asarray(path_ref[0], dtype=np.float64)
+    vd = np.asarray(path_ref[1], dtype=np.float64)
+    speed = float(np.hypot(vd[0], vd[1]))
+    side = np.array([-vd[1], vd[0], 0.0]) / speed if speed > 1e-6 else np.array([0.0, 1.0, 0.0])
+    o = np.asarray(p_m, dtype=np.float64) - q0
+    n3 = float(np.linalg.norm(vd))
+    if n3 > 1e-6:
+        o = o - (o @ vd) / n3**2 * vd  # the offset across the path
+    c = np.array([x for x in cfg.path_sidestep_mps if x > 0.0], dtype=np.float64)[:, None]
+    parts = [np.array(cfg.path_speed_scales, dtype=np.float64)[:, None] * vd,
+             vd + c * side, vd - c * side, vd + c * np.array([0.0, 0.0, 1.0]), vd - c * np.array([0.0, 0.0, 1.0])]
+    on = float(np.linalg.norm(o))
+    if on > 0.1:
+        parts.append(vd - c * (o / on))
+    cand = np.vstack(parts)
+    cand[:, 2] = np.clip(cand[:, 2], -limits.max_vertical_speed_mps, limits.max_vertical_speed_mps)
+    n = np.linalg.norm(cand, axis=1)
+    return cand * np.minimum(1.0, limits.max_speed_mps / np.maximum(n, 1e-12))[:, None]
+
+
+def offset_candidates(
+    p_m, v_mps, path_ref: tuple, taus_s: np.ndarray, commit_s: float, limits: VehicleLimits, cfg: PredictiveConfig,
+    v_pipeline_mps=None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Offset-path candidates: (first velocity commands (K, 3) m/s, predicted positions (K, T, 3) m at ``taus_s``,
+    offsets (K, 3): lateral m, vertical m, along-speed share).
+
+    path_ref: (a point on the mission path (m), the path velocity there (m/s)), taken as a straight line over the
+    look-ahead. Candidate k flies that line shifted by (lateral d_y, vertical d_z) at s x the path speed: the
+    sideways command is the square-root law ``sign(e) min(v_max, k |e|, sqrt(2 a_b |e|))`` on the offset error e
+    (k = ``offset_gain_per_s``, a_b half the horizontal acceleration limit, so it settles on the offset without
+    overshoot), vertical the same within the climb limit. Until ``commit_s`` (s) the prediction flies the commands
+    already on their way (``v_pipeline_mps``, the last command sent, m/s; default: the present velocity held), then
+    moves the velocity towards each step's command within the acceleration limits. (Holding the present velocity
+    instead let successive re-plans each turn back in a little sooner than the last one predicted: the commands in
+    the pipeline were already turning, and a hovering intruder's well clear was lost by 0.6 m on the hand-built test.)
+    """
+    q0 = np.asarray(path_ref[0], dtype=np.float64)
+    vd = np.asarray(path_ref[1], dtype=np.float64)
+    p0 = np.asarray(p_m, dtype=np.float64)
+    v0 = np.asarray(v_mps, dtype=np.float64)
+    speed = float(np.hypot(vd[0], vd[1]))
+    if speed > 1e-6:
+        u = np.array([vd[0], vd[1], 0.0]) / speed
+    else:  # hovering on the path: any horizontal frame will do, the along-speed share is then moot
+        u = np.array([1.0, 0.0, 0.0])
+    n = np.array([-u[1], u[0], 0.0])
+    z = np.array([0.0, 0.0, 1.0])
+    rel = p0 - q0
+    y0, z0 = float(rel @ n), float(rel @ z)
+    lat = np.array(sorted({0.0} | {x for d in cfg.offset_lateral_m for x in (d, -d)} | {round(y0, 2)}))
+    ver = np.array(sorted({0.0} | {x for d in cfg.offset_vertical_m for x in (d, -d)} | {round(z0, 2)}))
+    sc = np.array(cfg.offset_speed_scales, dtype=np.float64)
+    D_y, D_z, S = (a.ravel() for a in np.meshgrid(lat, ver, sc, indexing="ij"))
+    a_h, _, a_z, _ = limits.channel_limits()
+    a_z = a_h if a_z is None else a_z
+    v_along = np.minimum(S * speed, limits.max_speed_mps)
+    v_side_max = np.minimum(cfg.offset_max_speed_mps, np.sqrt(np.maximum(limits.max_speed_mps**2 - v_along**2, 0.0)))
+    v_up_max = limits.max_vertical_speed_mps
+    k = cfg.offset_gain_per_s
+
+    def side_cmd(e, vmax, a_b):
+        m = np.abs(e)
+        return np.sign(e) * np.minimum(np.minimum(vmax, k * m), np.sqrt(2.0 * a_b * m))
+
+    def command(y, zz):
+        return (v_along[:, None] * u + side_cmd(D_y - y, v_side_max, 0.5 * a_h)[:, None] * n
+                + (vd[2] + side_cmd(D_z - zz, v_up_max, 0.5 * a_z))[:, None] * z)
+
+    K, T = len(D_y), len(taus_s)
+    first = command(np.full(K, y0), np.full(K, z0))
+    pos = np.empty((K, T, 3))
+    p = np.broadcast_to(p0, (K, 3)).copy()
+    v = np.broadcast_to(v0, (K, 3)).copy()
+    v_pipe = v0 if v_pipeline_mps is None else np.asarray(v_pipeline_mps, dtype=np.float64)
+    t_prev = 0.0
+    for i, tau in enumerate(taus_s):  # T ~ 30 steps, vectorised over the K candidates
+        dt = float(tau) - t_prev
+        t_prev = float(tau)
+        if dt > 0.0:
+            if tau > commit_s + 1e-9 or v_pipeline_mps is not None:
+                if tau > commit_s + 1e-9:
+                    r = p - q0
+                    dv = command(r @ n, r @ z) - v
+                else:
+                    dv = v_pipe - v
+                dh = dv - (dv @ z)[:, None] * z
+                nh = np.linalg.norm(dh, axis=1)
+                dh *= np.minimum(1.0, a_h * dt / np.maximum(nh, 1e-12))[:, None]
+                dz = np.clip(dv @ z, -a_z * dt, a_z * dt)
+                v_new = v + dh + dz[:, None] * z
+                p = p + 0.5 * (v + v_new) * dt
+                v = v_new
+            else:
+                p = p + v * dt
+        pos[:, i] = p
+    return first, pos, np.stack([D_y, D_z, S], axis=1)
+
+
+def candidate_cost(cand_mps: np.ndarray, v_nom_mps, v_cmd_prev_mps, cfg: PredictiveConfig,
+                   lag_s: float = 0.0) -> np.ndarray:
     """Cost J (K,) of candidate velocities (K, 3) m/s: weighted deviation from the nominal, a progress term for
-    falling behind the nominal along its own direction, and the change from the previous command (jerk proxy)."""
+    falling behind the nominal along its own direction, and the change from the previous command (jerk proxy).
+
+    lag_s: mission time already lost in this avoidance (s); with ``progress_lag_s`` > 0 the progress weight grows
+    as (1 + (lag_s / progress_lag_s)^2), so waiting for a crossing intruder is cheap for a few seconds but waiting
+    in front of a hovering one is not cheap for ever."""
     v_nom = np.asarray(v_nom_mps, dtype=np.float64)
     w = np.array([1.0, 1.0, cfg.vertical_weight])
     cost = np.sum((w * (cand_mps - v_nom)) ** 2, axis=1)
     speed = float(np.hypot(v_nom[0], v_nom[1]))
     if speed > 1e-6:
         u = np.array([v_nom[0], v_nom[1], 0.0]) / speed
-        cost += cfg.progress_weight * np.maximum(speed - cand_mps @ u, 0.0) ** 2
+        w_p = cfg.progress_weight * (1.0 + (lag_s / cfg.progress_lag_s) ** 2 if cfg.progress_lag_s > 0.0 else 1.0)
+        cost += w_p * np.maximum(speed - cand_mps @ u, 0.0) ** 2
     return cost + cfg.jerk_weight * np.sum((cand_mps - np.asarray(v_cmd_prev_mps)) ** 2, axis=1)
+
+
+def _choose_offset(t_ns, p_m, v_mps, v_cmd_prev_mps, path_ref, tracks, taus, after, commit, now, limits, volumes,
+                   cfg: PredictiveConfig, v_pipeline_mps=None):
+    """The least-cost conflict-free offset-path candidate: (velocity command m/s, its margin, offset (3,)) or None.
+
+    Cost: ``offset_cost_weight`` (d_y^2 + (vertical_weight d_z)^2) for the deviation itself, ``progress_weight``
+    (1 - s)^2 |v_d|^2 for falling behind (s^2 - 1 above the path speed, unweighted), and ``jerk_weight`` x the change
+    of the command from the previous one.
+    """
+    first, pos, offs = offset_candidates(p_m, v_mps, path_ref, taus, commit, limits, cfg, v_pipeline_mps)
+    dh, dv, sh, sv = _separations(pos[:, after], tracks, t_ns, taus[after], cfg, cfg.manoeuvre_probe_turn_rate_radps)
+    worst = relative_worst(_margin(dh, dv, sh, sv, volumes.well_clear_h_m, volumes.well_clear_v_m, True), now)
+    ok = worst >= cfg.offset_margin
+    if not np.any(ok):
+        return None
+    vd = np.asarray(path_ref[1], dtype=np.float64)
+    sp2 = float(vd[0] ** 2 + vd[1] ** 2)
+    s = offs[:, 2]
+    cost = cfg.offset_cost_weight * (offs[:, 0] ** 2 + (cfg.vertical_weight * offs[:, 1]) ** 2)
+    cost += cfg.progress_weight * np.maximum(1.0 - s, 0.0) ** 2 * sp2 + np.maximum(s - 1.0, 0.0) ** 2 * sp2
+    cost += cfg.jerk_weight * np.sum((first - np.asarray(v_cmd_prev_mps, dtype=np.float64)) ** 2, axis=1)
+    k = int(np.argmin(np.where(ok, cost, np.inf)))
+    return first[k].copy(), float(worst[k]), offs[k].copy()
 
 
 def choose_velocity(
@@ -335,6 +484,8 @@ def choose_velocity(
     cfg: PredictiveConfig,
     search_always: bool = False,
     path_ref: tuple | None = None,
+    v_pipeline_mps=None,
+    lag_s: float = 0.0,
 ) -> AvoidanceChoice:
     """Least-deviating conflict-free velocity (m/s) for the ownship at ``p_m`` (m) moving at ``v_mps`` (m/s).
 
@@ -365,6 +516,11 @@ def choose_velocity(
                                                                 w_probe), *wc), now)[0])
     if nominal_margin >= 0.0 and not search_always:
         return AvoidanceChoice(v_nom.copy(), nominal_margin, True, False, nominal_margin, 0)
+    if path_ref is not None and cfg.path_offsets:
+        off = _choose_offset(t_ns, p_m, v_mps, v_cmd_prev_mps, path_ref, tracks, taus, after, commit, now, limits,
+                             volumes, cfg, v_pipeline_mps)
+        if off is not None:
+            return AvoidanceChoice(off[0], off[1], True, nominal_margin < 0.0, nominal_margin, 0, offset=off[2])
     cand = candidate_velocities(v_nom, v_cmd_prev_mps, limits, cfg)
     speed = float(np.hypot(v_nom[0], v_nom[1]))
     if speed > 1e-6:
@@ -377,18 +533,29 @@ def choose_velocity(
         along = along[along >= 0.5 * speed]
         across = v_nom - float(v_nom @ u) * u  # keep the nominal's cross-track (path-keeping) part
         cand = np.vstack([cand, along[:, None] * u + across])
+    if path_ref is not None and cfg.path_candidates:
+        cand = np.vstack([cand, path_candidates(p_m, path_ref, limits, cfg)])
     own = ownship_positions(p_m, v_mps, cand, taus, commit, a_h, a_z)
     dh, dv, sh, sv = _separations(own[:, after], tracks, t_ns, taus[after], cfg, w_probe)
-    cost = candidate_cost(cand, v_nom, v_cmd_prev_mps, cfg)
+    cost = candidate_cost(cand, v_nom, v_cmd_prev_mps, cfg, lag_s)
     if path_ref is not None and cfg.offset_weight > 0.0:
         q0 = np.asarray(path_ref[0], dtype=np.float64)
         vd = np.asarray(path_ref[1], dtype=np.float64)
         n = float(np.linalg.norm(vd))
         d = own - q0  # (K, T, 3) from the path point; the offset is the part across the path direction
+        back = np.zeros(d.shape[:2])
         if n > 1e-6:
             u3 = vd / n
-            d = d - (d @ u3)[..., None] * u3
-        cost = cost + cfg.offset_weight * np.mean(np.sum(d**2, axis=2), axis=1)
+            along = d @ u3
+            d = d - along[..., None] * u3
+            # Backing away along the path is no offset from its line, but it is no resolution either: in front of a
+            # head-on intruder it is conflict-free for any look-ahead and it retreated 20 m (offset_weight 2).
+            back = np.minimum(along, 0.0) ** 2
+        off2 = np.sum(d**2, axis=2) + back
+        if cfg.offset_deadband_m > 0.0:
+            # The offset any sidestep needs costs nothing; running far off (ahead of a crossing intruder) does.
+            off2 = np.maximum(np.sqrt(off2) - cfg.offset_deadband_m, 0.0) ** 2
+        cost = cost + cfg.offset_weight * np.mean(off2, axis=1)
     worst = relative_worst(_margin(dh, dv, sh, sv, *wc), now)
     ok = worst >= 0.0
     if np.any(ok):

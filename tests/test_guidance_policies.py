@@ -81,14 +81,14 @@ def test_head_on_conflict_is_detected_and_the_chosen_velocity_keeps_well_clear()
     np.testing.assert_array_equal(ch2.velocity_mps, v)
 
 
-def _fly(policy: str, intruder_fn, t_end_s=40.0):
+def _fly(policy: str, intruder_fn, t_end_s=40.0, pred: dict | None = None):
     """Guidance on a straight mission with a perfect velocity-tracking vehicle and a given intruder truth."""
     mission = CubicSplineTrajectory.from_waypoints(np.array([[0, 0, 10], [60, 0, 10.0]]), 1.5,
                                                    max_accel_mps2=2.0)
     # The vehicle here follows each setpoint exactly: no response lag beyond the command shaping itself, so no lag
     # for the setpoint to lead either.
     g = Guidance(mission, GuidanceConfig.from_mapping(
-        {"policy": policy, "predictive": {"response_lag_s": 0.0, "autopilot_lead_s": 0.0}}))
+        {"policy": policy, "predictive": {"response_lag_s": 0.0, "autopilot_lead_s": 0.0, **(pred or {})}}))
     p, v = np.array([0.0, 0, 10]), np.zeros(3)
     log = []
     for k in range(int(t_end_s / 0.1)):
@@ -103,13 +103,20 @@ def _fly(policy: str, intruder_fn, t_end_s=40.0):
 
 
 def test_predictive_avoids_a_hovering_intruder_and_returns_smoothly_onto_the_path():
-    mission, log = _fly("predictive", lambda t: (np.array([20.0, 0.3, 10.0]), np.zeros(3)))
+    # Without the offset cost (the defaults until session 4) well clear is kept with 0.15 m to spare.
+    _, log0 = _fly("predictive", lambda t: (np.array([20.0, 0.3, 10.0]), np.zeros(3)),
+                   pred={"offset_weight": 0.0, "path_candidates": False})
+    assert min(h for *_, h in log0) >= 4.0
+    # ... and it creeps: the mission (40 s nominal) ends 6 m short at 40 s, so it is given 50 s here.
+    mission, log = _fly("predictive", lambda t: (np.array([20.0, 0.3, 10.0]), np.zeros(3)), t_end_s=50.0)
     reasons = [r for r, *_ in log]
     first = {r: reasons.index(r) for r in (Reason.AVOIDING, Reason.RETURNING)}
     assert Reason.FOLLOWING == reasons[0] and first[Reason.AVOIDING] < first[Reason.RETURNING]
     assert reasons[-1] == Reason.FOLLOWING  # handed back to the mission
     h_sep = np.array([h for *_, h in log])
-    assert h_sep.min() >= 4.0  # well clear kept against a well-tracked, hovering intruder
+    # The offset cost (offset_weight 0.5) creeps past closer: 3.83 m, a measured trade (the battery's deviation and
+    # return time); far from the 2 m NMAC, but no longer the full 4 m well clear on this vehicle without latency.
+    assert h_sep.min() >= 3.8
     v = np.array([vv for _, _, vv, _, _ in log])
     a = np.diff(v, axis=0) / 0.1
     assert np.max(np.linalg.norm(a, axis=1)) <= 2.5 + 1e-6  # no jump anywhere, including the hand-back
@@ -404,3 +411,145 @@ def test_turning_hypotheses_see_an_intruder_that_may_turn_into_the_ownship():
             a_h, j_h, a_z, _ = lim.channel_limits()
             own = ownship_positions(p, v0, ch.velocity_mps[None], taus, 0.5 + 0.5 * a_h / j_h, a_h, a_z)
             assert ch.feasible and probe_margins(own, [tr], 0, taus, vol, cfg).min() >= -1e-9
+
+
+# ------------------------------------------------------------------------------------------------ session 5: deviation
+def test_path_candidates_hold_the_offset_step_across_it_and_lead_back_to_the_path():
+    from saa_guidance.config import PredictiveConfig, VehicleLimits
+    from saa_guidance.predictive import path_candidates
+
+    lim = VehicleLimits()
+    pc = PredictiveConfig(path_candidates=True)
+    vd = np.array([2.0, 0.0, 0.0])
+    # 3 m left of and 1 m above a path along +x
+    cand = path_candidates([5.0, 3.0, 11.0], ([5.0, 0.0, 10.0], vd), lim, pc)
+    speeds = np.linalg.norm(cand, axis=1)
+    assert np.all(speeds <= lim.max_speed_mps + 1e-9) and np.all(np.abs(cand[:, 2]) <= lim.max_vertical_speed_mps + 1e-9)
+    has = lambda v: bool(np.any(np.all(np.abs(cand - v) < 1e-9, axis=1)))  # noqa: E731
+    for s in pc.path_speed_scales:
+        assert has(s * vd)  # along the path only: the offset is held
+    back = np.array([0.0, -3.0, -1.0]) / np.sqrt(10.0)  # from the ownship straight back to the path line
+    for c in pc.path_sidestep_mps:
+        assert has(vd + [0, c, 0]) and has(vd - [0, c, 0])  # across the path, either side
+        v_back = vd + c * back
+        v_back[2] = np.clip(v_back[2], -lim.max_vertical_speed_mps, lim.max_vertical_speed_mps)
+        assert has(v_back * min(1.0, lim.max_speed_mps / np.linalg.norm(v_back)))
+    # on the path itself there is no "back" direction: only the along and sidestep families
+    on = path_candidates([5.0, 0.0, 10.0], ([5.0, 0.0, 10.0], vd), lim, pc)
+    assert len(on) == len(pc.path_speed_scales) + 4 * len(pc.path_sidestep_mps)
+
+
+def test_the_limits_timed_return_is_the_shortest_within_the_acceleration_and_jerk_shares():
+    for timing in ("speed", "limits"):
+        g = _straight_guidance({"return_timing": timing, "return_min_s": 1.0})
+        g.step(0, NavState(0, np.array([0.0, 0, 10]), np.array([2.0, 0, 0])), [], 0)
+        p, v = np.array([10.0, 3.0, 10.0]), np.array([2.0, 0.5, 0.0])
+        ret = g._start_return(p, v)
+        T = ret.t_end_s
+        np.testing.assert_allclose(ret.sample(0.0)[0], p, atol=1e-9)  # starts where the vehicle is, as it moves
+        np.testing.assert_allclose(ret.sample(0.0)[1], v, atol=1e-9)
+        _, _, a = ret.sample(np.linspace(0.0, T, 21))
+        assert np.linalg.norm(a, axis=1).max() <= 0.8 * 2.5 + 1e-9
+        if timing == "speed":
+            T_speed = T
+            continue
+        assert np.linalg.norm(ret.jerk(0.0)) <= 0.5 * 5.0 + 1e-9
+        # the speed timing is already near the acceleration share here (3.75 s against 3.80 s on the 10 % grid)
+        assert abs(T - T_speed) < 0.1 * T_speed
+        # one 10 % step shorter breaks a limit: it is the shortest on its grid
+        g2 = _straight_guidance({"return_timing": "limits", "return_min_s": T / 1.1 - 1e-6, "return_max_s": T / 1.1})
+        g2.step(0, NavState(0, np.array([0.0, 0, 10]), np.array([2.0, 0, 0])), [], 0)
+        short = g2._start_return(p, v)
+        _, _, a2 = short.sample(np.linspace(0.0, short.t_end_s, 21))
+        assert (np.linalg.norm(a2, axis=1).max() > 0.8 * 2.5 or np.linalg.norm(short.jerk(0.0)) > 0.5 * 5.0)
+
+
+def _fly_delayed(pred: dict, q0, qv, speed: float, t_end_s: float, delay_steps: int = 5):
+    """Straight mission along +x; the vehicle flies each setpoint ``delay_steps`` x 0.1 s late (the 0.5 s latency the
+    guidance assumes); the intruder (truth q0 + qv t) is tracked perfectly inside 8 m."""
+    mission = CubicSplineTrajectory.from_waypoints(np.array([[0, 0, 10], [90, 0, 10.0]]), speed, max_accel_mps2=2.0)
+    g = Guidance(mission, GuidanceConfig.from_mapping(
+        {"predictive": {"response_lag_s": 0.0, "autopilot_lead_s": 0.0, **pred}}))
+    p, v = np.array([0.0, 0, 10]), np.zeros(3)
+    fifo = [np.zeros(3)] * delay_steps
+    P, H = [], []
+    for k in range(int(t_end_s / 0.1)):
+        t_ns = k * S // 10
+        q = np.asarray(q0, float) + np.asarray(qv, float) * k * 0.1
+        tracks = [_track(q, qv, t_ns)] if np.linalg.norm(q - p) < 8.0 else []
+        out = g.step(t_ns, NavState(t_ns, p, v), tracks, t_ns)
+        fifo.append(out.velocity_enu_mps)
+        v = fifo.pop(0)
+        p = p + v * 0.1
+        P.append(p.copy())
+        H.append(np.hypot(*(q - p)[:2]))
+    return np.array(P), np.array(H)
+
+
+def test_the_offset_cost_lets_a_crossing_intruder_pass_instead_of_running_ahead_of_it():
+    # An intruder overtaking at 30 deg from behind on the right, 0.4 m/s slower along the path: the velocity cost alone
+    # picks the cheap small swerve to the left, in front of it, and then keeps running ahead of it (15 m off the
+    # path); counting the predicted offset itself, the ownship lets it cross ahead by speed control on the path.
+    old = {"offset_weight": 0.0, "path_candidates": False}  # the defaults until session 4
+    P0, H0 = _fly_delayed(old, [2.0, -13.0, 10.0], [2.6, 1.6, 0.0], 3.0, 30.0)
+    assert np.abs(P0[:, 1]).max() > 10.0
+    for pred in ({}, {"offset_weight": 2.0}):  # today's defaults (0.5) and a heavier weight
+        P2, H2 = _fly_delayed(pred, [2.0, -13.0, 10.0], [2.6, 1.6, 0.0], 3.0, 30.0)
+        assert np.abs(P2[:, 1]).max() < 1.0 and np.abs(P2[:, 2] - 10.0).max() < 0.5, pred
+        assert H2.min() > 3.9, pred  # well clear kept to within 0.1 m
+        assert P2[-1, 0] > 60.0, pred  # and it got on with the mission
+    assert H0.min() > 3.9
+
+
+def test_backing_away_along_the_path_counts_as_offset():
+    # A slow head-on intruder coming down the path: with a large offset weight and an offset measured across the
+    # path only, backing away in front of it was "no offset" and conflict-free for any look-ahead (it retreated 20 m
+    # in the battery); counted as offset, the ownship steps aside and passes.
+    P, H = _fly_delayed({"offset_weight": 2.0}, [16.0, 0.2, 10.0], [-1.0, 0.0, 0.0], 1.0, 30.0)
+    assert H.min() > 2.0
+    x_max_so_far = np.maximum.accumulate(P[:, 0])
+    assert np.max(x_max_so_far - P[:, 0]) < 2.0  # never more than 2 m back along the path
+    assert P[-1, 0] > 20.0  # passed the intruder (which started 16 m ahead) and went on
+
+
+def test_offset_path_candidates_hold_their_offset_and_settle_on_it_without_overshoot():
+    from saa_guidance.config import PredictiveConfig, VehicleLimits
+    from saa_guidance.predictive import offset_candidates
+
+    lim = VehicleLimits()
+    pc = PredictiveConfig(path_offsets=True)
+    taus = np.arange(0.0, 12.0 + 1e-9, 0.2)
+    vd = np.array([2.0, 0.0, 0.0])
+    # 3 m left of a path along +x, flying along it at the path speed
+    p0, v0 = np.array([10.0, 3.0, 10.0]), vd.copy()
+    first, pos, offs = offset_candidates(p0, v0, ([10.0, 0.0, 10.0], vd), taus, 0.75, lim, pc)
+    assert pos.shape == (len(offs), len(taus), 3) and first.shape == (len(offs), 3)
+
+    def pick(dy, dz, s):
+        return int(np.flatnonzero(np.all(np.abs(offs - [dy, dz, s]) < 1e-9, axis=1))[0])
+
+    hold = pick(3.0, 0.0, 1.0)  # the present offset is always a candidate: no drift, no sideways command
+    np.testing.assert_allclose(pos[hold, :, 1], 3.0, atol=1e-9)
+    np.testing.assert_allclose(first[hold], vd, atol=1e-9)
+    np.testing.assert_allclose(np.diff(pos[hold, :, 0]) / 0.2, 2.0, atol=1e-9)
+    for dy in (0.0, 6.0):
+        y = pos[pick(dy, 0.0, 1.0), :, 1]
+        assert abs(y[-1] - dy) < 0.05  # settled on the shifted path ...
+        assert (np.all(y >= dy - 1e-6) if dy < 3.0 else np.all(y <= dy + 1e-6))  # ... without overshooting it
+        vy = np.diff(y) / 0.2
+        assert np.abs(vy).max() <= pc.offset_max_speed_mps + 1e-6
+    # the vertical offsets respect the climb limit; the along-speed share is flown
+    up = pos[pick(0.0, 2.5, 1.0)]
+    assert abs(up[-1, 2] - 12.5) < 0.05 and np.abs(np.diff(up[:, 2]) / 0.2).max() <= lim.max_vertical_speed_mps + 1e-6
+    slow = pos[pick(3.0, 0.0, 0.5)]
+    assert abs((slow[-1, 0] - slow[-6, 0]) / 1.0 - 1.0) < 1e-6
+
+
+def test_a_progress_weight_growing_with_the_lost_time_gets_past_a_hovering_intruder():
+    # With a heavy offset cost, stopping in front of a hovering intruder on the path is the cheapest conflict-free
+    # plan for ever; a progress weight that grows with the mission time lost ends the wait.
+    q = [20.0, 0.3, 10.0]
+    P0, _ = _fly_delayed({"offset_weight": 2.0, "progress_lag_s": 0.0}, q, [0, 0, 0], 1.5, 40.0)
+    P6, H6 = _fly_delayed({"offset_weight": 2.0, "progress_lag_s": 6.0}, q, [0, 0, 0], 1.5, 40.0)
+    assert P0[:, 0].max() < 17.0  # never passes it
+    assert P6[-1, 0] > 30.0 and H6.min() > 3.5  # passes it (closer than well clear after waiting at its edge)
