@@ -265,10 +265,11 @@ def _memory_run(console, config: Path | None, minutes: float, seed: int) -> None
     rss1 = _rss_mb()
     if rss0 is None:
         rss0 = samples[0][1] if samples else rss1
+    peak = max([rss1] + [v for m, v in samples if m * 60.0 >= warm_s])
     console.print(
         f"memory: one continuous simulated flight of {last_s / 60:.1f} min ({n_scans} scans, seed {seed}) in "
         f"{wall:.0f} s wall; RSS after the first {warm_s:.0f} s {rss0:.1f} MB, at the end {rss1:.1f} MB, growth "
-        f"{rss1 - rss0:+.1f} MB (target < 50 MB); max {max(v for _, v in samples):.1f} MB; "
+        f"{rss1 - rss0:+.1f} MB; max {peak:.1f} MB, peak growth {peak - rss0:+.1f} MB (target < 50 MB); "
         f"re-initialisations {loc.reinitializations}; map trims to the point budget {loc.front.map_trims} "
         f"(budget {_budget_text(loc)})"
     )

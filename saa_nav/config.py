@@ -71,9 +71,11 @@ class KissSettings(_Strict):
     # voxels scan after scan (seed-11 city flight: 1.2 M points against 0.15-0.23 M with the true poses, and +105 MB
     # of resident memory over 30 minutes). The fused map is therefore also bounded by a point count: when it would
     # exceed map_max_points it is trimmed to the map_trim_fraction share of it nearest to the sensor (the part the
-    # next scans register against; a smeared map's near part is also the recent, self-consistent one).
+    # next scans register against; a smeared map's near part is also the recent, self-consistent one). Same 30-minute
+    # flight (peak RSS growth over the first minute's): 500k points +55 MB, 350k points +40 MB. The 120 s seed-3
+    # flight's map peaks just above 280k (2 trims at 350k, ATE 0.548 m against 0.556 m unbounded).
     map_max_points: int | None = Field(
-        500_000, gt=0, description="fused map point budget (2-3x a city map at 100 m; None: distance bound only)"
+        350_000, gt=0, description="fused map point budget (1.5-2x a city map at 100 m; None: distance bound only)"
     )
     map_trim_fraction: float = Field(0.6, gt=0, lt=0.8, description="share of map_max_points kept by a trim")
 

@@ -245,6 +245,30 @@ def registration_quality(
     return RegistrationQuality(n_in, residual, evals, evecs, degenerate, cov)
 
 
+def _release_freed_heap() -> None:
+    """Give the C heap's free pages back to the operating system (glibc ``malloc_trim``; no-op elsewhere).
+
+    A map trim frees ~10^5 voxel blocks inside the heap, and the read-back arrays of a few MB land there too once
+    glibc has raised its mmap threshold; glibc keeps all of it, so resident memory would only ever rise (seed-11
+    city flight, 600 s, 500k-point budget: +58 MB peak RSS growth without this call, +28 MB with it; 30 minutes:
+    +73 MB and +55 MB). Called only after a trim (a few per minute at most).
+    """
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        import ctypes
+        import ctypes.util
+
+        try:
+            _MALLOC_TRIM = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM = None
+
+
 @dataclass(frozen=True)
 class RegistrationResult:
     """One registered scan: the LIDAR pose at scan end, the guess it started from and the points for the map."""
@@ -378,10 +402,13 @@ class GuidedKissICP:
             keep = int(self.settings.map_trim_fraction * budget)
             d2 = np.sum((pts - origin_world) ** 2, axis=1)
             nearest = np.argpartition(d2, keep)[:keep]
+            kept = np.ascontiguousarray(pts[nearest])
+            del pts, d2, nearest
             self.local_map.clear()
-            self.local_map.add_points(np.ascontiguousarray(pts[nearest]))
+            self.local_map.add_points(kept)
             self.map_trims += 1
             n = keep
+            _release_freed_heap()
         self._map_points_bound = n
 
     def reset_threshold(self) -> None:

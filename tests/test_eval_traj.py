@@ -244,3 +244,17 @@ def test_recording_carries_its_lidar_mounting(tmp_path):
         bag.write("/imu/data", ImuSample(2_000, np.array([0, 0, 9.8]), np.zeros(3)))
     with open_recording(plain) as rec:
         assert np.allclose(_nav_config_for(rec, NavConfig()).body_from_lidar(), NavConfig().body_from_lidar())
+
+
+def test_bench_nav_prints_both_modes_their_ratios_and_the_memory_run(sim_bag):
+    """``saa bench nav`` on the same scans for both modes, then a short memory run: every figure the issue asks for
+    is printed (latency ratio, fused median against 20 ms, ATE ratio, RSS growth and its peak, map trims)."""
+    r = saa("bench", "nav", sim_bag, "--memory-minutes", "0.3")  # all 200 scans: the turn makes ATE defined
+    assert r.returncode == 0, r.stderr
+    out = " ".join(r.stdout.split())  # rich wraps lines at the terminal width
+    assert "ratio fused / KISS-ICP-only: median latency" in out
+    ate = float(out.split("ATE ")[-1].split(" (target <= 0.6)")[0])
+    assert np.isfinite(ate) and ate > 0
+    assert "fused median latency" in out and "(target <= 20 ms per VLP-16 scan)" in out
+    assert "memory: one continuous simulated flight of 0.3 min" in out
+    assert "peak growth" in out and "map trims to the point budget 0 (budget 350000 points)" in out
