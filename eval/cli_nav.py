@@ -217,7 +217,23 @@ def bench_nav(
 
     if memory_minutes <= 0:
         return
-    _memory_run(console, config, memory_minutes, memory_seed)
+    # A fresh process: the comparison above has already raised this one's heap to its own high-water mark, which
+    # would hide the memory run's growth (measured: +7 MB peak after the 1200-scan comparison, +40 MB fresh).
+    import multiprocessing
+
+    proc = multiprocessing.get_context("spawn").Process(
+        target=_memory_run_child, args=(config, memory_minutes, memory_seed)
+    )
+    proc.start()
+    proc.join()
+    if proc.exitcode != 0:
+        raise typer.Exit(proc.exitcode or 1)
+
+
+def _memory_run_child(config: Path | None, minutes: float, seed: int) -> None:
+    from rich.console import Console
+
+    _memory_run(Console(), config, minutes, seed)
 
 
 def _budget_text(loc) -> str:
