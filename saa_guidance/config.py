@@ -142,6 +142,12 @@ class PredictiveConfig(_Strict):
         "same for every candidate (the intruder arrives before any command acts) it is what makes the escape big",
     )
     best_effort_cost_weight: float = Field(0.002, ge=0, description="share of J in the best-effort ranking")
+    best_effort_offset_cost: bool = Field(
+        True,
+        description="best effort: the cost share in the ranking includes the offset_weight term (else the velocity "
+        "cost only, as before the offset cost). Kept: the velocity cost alone gave LoWC rate 0.560 against 0.557, 11 "
+        "envelope NMACs against 10, dev p95 8.55 m against 7.58 (300 encounters, seed 3)",
+    )
     best_effort_wc_weight: float = Field(
         0.5, ge=0,
         description="best effort: weight of the mean well-clear intrusion depth over the look-ahead; without it an "
@@ -220,6 +226,18 @@ class PredictiveConfig(_Strict):
         description="offset_weight counts only the offset beyond this, m (0: all of it). Off: with offset_weight 2 "
         "on the seed-3 battery 3 m gave dev p95 5.8 m, return p95 19.9 s, 10 envelope NMACs; 4 m 6.1 m, 19.0 s, 8 "
         "(2 without a dead band: 4.6 m, 12.7 s, 7)",
+    )
+    wc_buffer: float = Field(
+        0.15, ge=0, le=1.0,
+        description="the least-cost conflict-free candidate is chosen among those whose worst predicted well-clear "
+        "margin is at least this share of well clear (0.15: 4.6 m / 2.3 m), falling back to plain well clear when "
+        "none does; the conflict probe itself is unchanged (0: off). Against the offset cost pulling the escape to "
+        "the edge of well clear. 1000 encounters, seed 7, 0 -> 0.15: LoWC rate 0.551 -> 0.520, 38 -> 36 envelope "
+        "NMACs (6 new, 8 fixed), dev p95 7.46 -> 7.44 m, return p95 16.4 -> 16.3 s, jerk max 4.77 -> 4.80 m/s^3. "
+        "300-encounter batteries, seeds 3 / 11, against 0: LoWC rate 0.557 / 0.580 -> 0.540 / 0.560, envelope NMACs "
+        "10 / 14 -> 11 / 14 (dev p95 7.58 / 7.47 -> 7.58 / 7.46 m, return p95 16.7 / 17.2 -> 16.9 / 16.9 s); 0.1 gave "
+        "0.550 / 0.560 and 12 / 12. 0.2 waits for ever in front of the hand-built hovering intruder (stopping keeps "
+        "the buffer, passing does not)",
     )
     clear_hold_s: float = Field(0.5, ge=0, description="conflict-free time before handing back to the mission, s")
     response_lag_s: float = Field(

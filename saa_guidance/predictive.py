@@ -43,7 +43,9 @@ alone a small swerve in front of a crossing intruder was cheaper than letting it
 ahead of it, 10-15 m off the path. Path-relative candidates (:func:`path_candidates`, on) add the path velocity
 sped up, side-steps across it and moves back towards it to the absolute grid. Optional, off by default: an
 offset-path planner tried before the velocity search (:func:`offset_candidates`, ``path_offsets``), a progress
-weight growing with the mission time lost (``progress_lag_s``), a dead band on the offset cost.
+weight growing with the mission time lost (``progress_lag_s``), a dead band on the offset cost, a well-clear buffer
+the chosen escape must keep when any candidate does (``wc_buffer``: the offset cost pulls the cheapest escape to
+the edge of well clear).
 """
 
 from __future__ import annotations
@@ -538,6 +540,7 @@ def choose_velocity(
     own = ownship_positions(p_m, v_mps, cand, taus, commit, a_h, a_z)
     dh, dv, sh, sv = _separations(own[:, after], tracks, t_ns, taus[after], cfg, w_probe)
     cost = candidate_cost(cand, v_nom, v_cmd_prev_mps, cfg, lag_s)
+    cost_v = cost  # the velocity cost alone (best effort may rank by it, best_effort_offset_cost)
     if path_ref is not None and cfg.offset_weight > 0.0:
         q0 = np.asarray(path_ref[0], dtype=np.float64)
         vd = np.asarray(path_ref[1], dtype=np.float64)
@@ -559,6 +562,10 @@ def choose_velocity(
     worst = relative_worst(_margin(dh, dv, sh, sv, *wc), now)
     ok = worst >= 0.0
     if np.any(ok):
+        if cfg.wc_buffer > 0.0 and np.any(worst >= cfg.wc_buffer):
+            # The offset cost pulls the cheapest escape to the edge of well clear, where small prediction errors
+            # lose it: prefer those that keep a buffer, plain well clear only when none does.
+            ok = worst >= cfg.wc_buffer
         k = int(np.argmin(np.where(ok, cost, np.inf)))
         return AvoidanceChoice(cand[k].copy(), float(worst[k]), True, nominal_margin < 0.0, nominal_margin, 0)
     # No candidate avoids a deeper intrusion: keep the NMAC cylinder (with uncertainty) as far off as possible, the
@@ -584,7 +591,8 @@ def choose_velocity(
     # Commitment: in a symmetric geometry (head-on) left and right score alike and noise flips the choice every
     # step, which the command shaping averages into no turn at all; changing one's mind must pay.
     change = np.sum((cand - np.asarray(v_cmd_prev_mps, dtype=np.float64)) ** 2, axis=1)
-    k = int(np.argmax(score - cfg.best_effort_cost_weight * cost - cfg.commit_weight * change))
+    be_cost = cost if cfg.best_effort_offset_cost else cost_v
+    k = int(np.argmax(score - cfg.best_effort_cost_weight * be_cost - cfg.commit_weight * change))
     # The escape trigger: the nominal's (candidate 0) mean predicted path inside NMAC, without the sigma shrink (with
     # it, a young track's 2 m of shrink makes every close pass look like an NMAC).
     m_nom = _margin(dh[:1], dv[:1], sh, sv, volumes.nmac_h_m, volumes.nmac_v_m, False)[0]

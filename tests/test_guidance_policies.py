@@ -114,9 +114,9 @@ def test_predictive_avoids_a_hovering_intruder_and_returns_smoothly_onto_the_pat
     assert Reason.FOLLOWING == reasons[0] and first[Reason.AVOIDING] < first[Reason.RETURNING]
     assert reasons[-1] == Reason.FOLLOWING  # handed back to the mission
     h_sep = np.array([h for *_, h in log])
-    # The offset cost (offset_weight 0.5) creeps past closer: 3.83 m, a measured trade (the battery's deviation and
-    # return time); far from the 2 m NMAC, but no longer the full 4 m well clear on this vehicle without latency.
-    assert h_sep.min() >= 3.8
+    # The offset cost (offset_weight 0.5) alone creeps past closer (3.83 m, the edge of what the probe calls clear);
+    # the well-clear buffer (wc_buffer 0.15) keeps the full 4 m again (4.02 m).
+    assert h_sep.min() >= 4.0
     v = np.array([vv for _, _, vv, _, _ in log])
     a = np.diff(v, axis=0) / 0.1
     assert np.max(np.linalg.norm(a, axis=1)) <= 2.5 + 1e-6  # no jump anywhere, including the hand-back
@@ -495,8 +495,10 @@ def test_the_offset_cost_lets_a_crossing_intruder_pass_instead_of_running_ahead_
     assert np.abs(P0[:, 1]).max() > 10.0
     for pred in ({}, {"offset_weight": 2.0}):  # today's defaults (0.5) and a heavier weight
         P2, H2 = _fly_delayed(pred, [2.0, -13.0, 10.0], [2.6, 1.6, 0.0], 3.0, 30.0)
-        assert np.abs(P2[:, 1]).max() < 1.0 and np.abs(P2[:, 2] - 10.0).max() < 0.5, pred
-        assert H2.min() > 3.9, pred  # well clear kept to within 0.1 m
+        # The well-clear buffer (wc_buffer 0.15) costs a small sidestep (1.34 m at 0.5, 0.47 m at 2.0; 0.09 / 0.03 m
+        # without it) and keeps the full well clear (4.44 / 4.75 m; 3.94 / 3.98 m without it).
+        assert np.abs(P2[:, 1]).max() < 1.5 and np.abs(P2[:, 2] - 10.0).max() < 0.5, pred
+        assert H2.min() > 4.0, pred
         assert P2[-1, 0] > 60.0, pred  # and it got on with the mission
     assert H0.min() > 3.9
 
@@ -553,3 +555,28 @@ def test_a_progress_weight_growing_with_the_lost_time_gets_past_a_hovering_intru
     P6, H6 = _fly_delayed({"offset_weight": 2.0, "progress_lag_s": 6.0}, q, [0, 0, 0], 1.5, 40.0)
     assert P0[:, 0].max() < 17.0  # never passes it
     assert P6[-1, 0] > 30.0 and H6.min() > 3.5  # passes it (closer than well clear after waiting at its edge)
+
+
+def test_a_well_clear_buffer_picks_an_escape_that_keeps_it_and_falls_back_to_plain_well_clear():
+    # Head-on at 3.5 m/s closing: the cheapest conflict-free escape (offset cost on) passes with 6 % of well clear
+    # to spare without the buffer; with wc_buffer 0.1 the choice keeps 10 %, at a larger deviation from the nominal.
+    own, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
+    intruder = _track([14.0, 0.3, 10.0], [-1.5, 0, 0])
+
+    def choose(pred):
+        cfg = GuidanceConfig.from_mapping({"predictive": pred})
+        return choose_velocity(0, own, v, v, v, [intruder], cfg.latency_s, cfg.limits, cfg.volumes, cfg.predictive,
+                               path_ref=(np.array([0.0, 0, 10]), v))
+
+    plain, buffered = choose({"wc_buffer": 0.0}), choose({"wc_buffer": 0.1})
+    assert plain.feasible and buffered.feasible
+    assert 0.0 <= plain.min_margin < 0.1 <= buffered.min_margin
+    assert np.linalg.norm(buffered.velocity_mps - v) > np.linalg.norm(plain.velocity_mps - v)
+    # Closer (10 m), no candidate keeps even 10 %: the buffer falls back to plain well clear, the same choice as
+    # without it (conflict-free, not best effort).
+    near = _track([10.0, 0.3, 10.0], [-1.5, 0, 0])
+    ch = [choose_velocity(0, own, v, v, v, [near], c.latency_s, c.limits, c.volumes, c.predictive,
+                          path_ref=(np.array([0.0, 0, 10]), v))
+          for c in (GuidanceConfig.from_mapping({"predictive": {"wc_buffer": w}}) for w in (0.0, 0.1))]
+    assert ch[1].feasible and ch[1].level == 0 and 0.0 <= ch[1].min_margin < 0.1
+    np.testing.assert_array_equal(ch[0].velocity_mps, ch[1].velocity_mps)
