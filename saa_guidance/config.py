@@ -274,7 +274,9 @@ class PredictiveConfig(_Strict):
         "estimates at its detection times over this window replaces the tracker's velocity when it is the more "
         "certain one (0: off). The factor-graph tracker's constant-jerk state leaves a young track's velocity "
         "loose (sigma 0.6-0.9 m/s for its first 1-2 s) and it jumps by ~1 m/s from scan to scan, which flipped "
-        "head-on escapes from side to side, s",
+        "head-on escapes from side to side. Off: 2 s (with lead_while_returning) stopped the speed hunting behind a "
+        "slow in-trail intruder whose flickering track velocity toggled the conflict, and cut LoWC rate 0.520 -> "
+        "0.482, but gave 42 envelope NMACs against 36 (13 new, 7 fixed; 1000 encounters, seed 7), s",
     )
     velocity_fit_accel_mps2: float = Field(
         1.0, ge=0,
@@ -317,6 +319,14 @@ class PredictiveConfig(_Strict):
         "0.2 keeps the vehicle's response jerk under 5 m/s^3 with the 10 Hz setpoint hold (0.25 reached 5.1-5.3 "
         "m/s^3 in 1-5 % of the battery's encounters, at jerk reversals and the hand-back; 0: plain shaped "
         "setpoints), s",
+    )
+    lead_while_returning: bool = Field(
+        True,
+        description="the autopilot lead also while flying the return re-plan (else avoiding only): the vehicle "
+        "then follows the return spline instead of lagging it and swinging past the path (slow head-on: 0.85 -> "
+        "0.53 m past it, time to return 15.6 -> 12.7 s). 1000 encounters, seed 7, against off: return p95 16.3 -> "
+        "15.7 s (mean 7.9 -> 7.2 s), envelope NMACs 36 -> 35 (1 new, 2 fixed), LoWC rate 0.520 -> 0.521, dev p95 "
+        "7.44 m both, vehicle jerk p95 4.32 -> 4.29 m/s^3 (max 4.80 -> 4.42)",
     )
     lead_fade_accel_mps2: float = Field(
         0.2, gt=0,

@@ -186,7 +186,8 @@ class Guidance:
             # While avoiding, lead the autopilot's own velocity shaping (faded in and out, so the lead itself makes
             # no step): the vehicle then follows the jerk-limited reference instead of lagging it by ~0.5 s.
             pc = cfg.predictive
-            goal = 1.0 if (cfg.policy == "predictive" and reason == Reason.AVOIDING) else 0.0
+            leading = (Reason.AVOIDING, Reason.RETURNING) if pc.lead_while_returning else (Reason.AVOIDING,)
+            goal = 1.0 if (cfg.policy == "predictive" and reason in leading) else 0.0
             # The fade itself moves the setpoint by d(gain) x lead x a: bounded (PredictiveConfig.lead_fade_accel_mps2).
             a_h_now = float(np.hypot(self.shaper.a[0], self.shaper.a[1]))
             step = pc.lead_fade_accel_mps2 * dt / max(pc.autopilot_lead_s * a_h_now, 1e-9)

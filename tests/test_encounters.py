@@ -15,6 +15,7 @@ from eval.encounters import (
     EncounterConfig,
     EncounterSpec,
     SimpleCVTracker,
+    _path_distance,
     aggregate,
     feasibility,
     generate_encounters,
@@ -92,6 +93,24 @@ def test_closed_loop_head_on_at_low_closing_speed_predictive_keeps_well_clear_un
     plain = run_encounter(spec, "predictive", cfg, GuidanceConfig.from_mapping({"predictive": {"autopilot_lead_s": 0}}))
     assert plain["peak_cmd_jerk_mps3"] <= 5.0 + 1e-6 and plain["peak_jerk_mps3"] <= 5.0
     assert res["predictive"]["frac_holding"] == 0.0
+
+
+def test_leading_the_autopilot_on_the_return_cuts_the_overshoot_past_the_path():
+    # The slow head-on above, flown through the fitted ArduCopter model: without the lead on the return re-plan the
+    # vehicle lags the spline by the autopilot's shaping delay and swings 0.85 m past the path after the hand-back
+    # (a second excursion that lengthens the time to return); leading it as while avoiding keeps it to ~0.5 m.
+    spec = _head_on(1.0, 0.3, after=24.0)
+    out = {}
+    for lead in (False, True):
+        g = GuidanceConfig.from_mapping({"predictive": {"lead_while_returning": lead}})
+        r = run_encounter(spec, "predictive", EncounterConfig(), g, keep_series=True)
+        dev, _ = _path_distance(r["series"]["own_m"], r["series"]["nominal_m"])
+        after_peak = dev[int(np.argmax(dev)):]
+        back = np.flatnonzero(after_peak < 0.5)
+        assert back.size and r["returned"] and not r["lowc"] and r["peak_jerk_mps3"] <= 5.0
+        out[lead] = (float(after_peak[back[0]:].max()), r["return_time_s"])
+    assert out[False][0] > 0.7 and out[True][0] < 0.6
+    assert out[True][1] < out[False][1] - 1.0
 
 
 def test_all_policies_share_one_encounter_and_the_aggregate_keeps_every_encounter():
