@@ -183,8 +183,9 @@ class Guidance:
             v_cmd = clip_velocity(v_target, cfg.limits)
             self.shaper.reset(v_cmd)
         else:
-            # While avoiding, lead the autopilot's own velocity shaping (faded in and out, so the lead itself makes
-            # no step): the vehicle then follows the jerk-limited reference instead of lagging it by ~0.5 s.
+            # While avoiding (and on the return re-plan, lead_while_returning), lead the autopilot's own velocity
+            # shaping (faded in and out, so the lead itself makes no step): the vehicle then follows the
+            # jerk-limited reference instead of lagging it by ~0.5 s.
             pc = cfg.predictive
             leading = (Reason.AVOIDING, Reason.RETURNING) if pc.lead_while_returning else (Reason.AVOIDING,)
             goal = 1.0 if (cfg.policy == "predictive" and reason in leading) else 0.0
