@@ -563,20 +563,18 @@ def test_a_well_clear_buffer_picks_an_escape_that_keeps_it_and_falls_back_to_pla
     own, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
     intruder = _track([14.0, 0.3, 10.0], [-1.5, 0, 0])
 
-    def choose(pred):
-        cfg = GuidanceConfig.from_mapping({"predictive": pred})
-        return choose_velocity(0, own, v, v, v, [intruder], cfg.latency_s, cfg.limits, cfg.volumes, cfg.predictive,
+    def choose(wc_buffer, track=intruder):
+        cfg = GuidanceConfig.from_mapping({"predictive": {"wc_buffer": wc_buffer}})
+        return choose_velocity(0, own, v, v, v, [track], cfg.latency_s, cfg.limits, cfg.volumes, cfg.predictive,
                                path_ref=(np.array([0.0, 0, 10]), v))
 
-    plain, buffered = choose({"wc_buffer": 0.0}), choose({"wc_buffer": 0.1})
+    plain, buffered = choose(0.0), choose(0.1)
     assert plain.feasible and buffered.feasible
     assert 0.0 <= plain.min_margin < 0.1 <= buffered.min_margin
     assert np.linalg.norm(buffered.velocity_mps - v) > np.linalg.norm(plain.velocity_mps - v)
     # Closer (10 m), no candidate keeps even 10 %: the buffer falls back to plain well clear, the same choice as
     # without it (conflict-free, not best effort).
     near = _track([10.0, 0.3, 10.0], [-1.5, 0, 0])
-    ch = [choose_velocity(0, own, v, v, v, [near], c.latency_s, c.limits, c.volumes, c.predictive,
-                          path_ref=(np.array([0.0, 0, 10]), v))
-          for c in (GuidanceConfig.from_mapping({"predictive": {"wc_buffer": w}}) for w in (0.0, 0.1))]
+    ch = [choose(w, near) for w in (0.0, 0.1)]
     assert ch[1].feasible and ch[1].level == 0 and 0.0 <= ch[1].min_margin < 0.1
     np.testing.assert_array_equal(ch[0].velocity_mps, ch[1].velocity_mps)
