@@ -239,6 +239,37 @@ class PredictiveConfig(_Strict):
         "0.550 / 0.560 and 12 / 12. 0.2 waits for ever in front of the hand-built hovering intruder (stopping keeps "
         "the buffer, passing does not)",
     )
+    pass_speed_boost_mps: float = Field(
+        1.5, ge=0,
+        description="while avoiding traffic that is not coming at the ownship (every track's velocity along the "
+        "path at least pass_min_along_mps), the search's reference along-path speed is the mission's plus this "
+        "(capped at pass_max_speed_mps): slow, in-trail and hovering intruders are passed quickly instead of being "
+        "trailed, m/s (0: off)",
+    )
+    pass_max_speed_mps: float = Field(4.0, gt=0, description="pass_speed_boost_mps: cap on the boosted speed, m/s")
+    pass_max_cross_mps: float = Field(
+        1.0, ge=0,
+        description="pass_speed_boost_mps: boost only when no track crosses the path faster than this, m/s (a "
+        "crossing intruder is let pass by slowing; speeding up ran ahead of it)",
+    )
+    pass_min_along_mps: float = Field(
+        -0.5, description="pass_speed_boost_mps: boost only when every track moves along the path at least this fast, m/s"
+    )
+    handback_hover_check: bool = Field(
+        True,
+        description="the hand-back re-plan must also keep well clear of each intruder held where it is now (a "
+        "small multirotor can stop at any time, and a coasting track's velocity jumps): a return that turns into "
+        "an intruder still beside or ahead waits until it is passed",
+    )
+    timing_robust: bool = Field(
+        True,
+        description="a conflict-free candidate must also be conflict-free if it acted at once (after the jerk ramp "
+        "only, not the sensing-to-actuation latency): a vehicle that answers sooner than assumed must not be "
+        "turned into the intruder by a choice that was clear only on the later response",
+    )
+    timing_robust_share: float = Field(
+        0.0, ge=0, le=1.0, description="timing_robust: the early response acts after this share of the latency, plus the jerk ramp"
+    )
     clear_hold_s: float = Field(0.5, ge=0, description="conflict-free time before handing back to the mission, s")
     response_lag_s: float = Field(
         0.25, ge=0, le=3.0,
@@ -350,6 +381,12 @@ class PredictiveConfig(_Strict):
         description="speed: the return spline lasts 2 e / return_speed_mps (e: the offset, m), stretched until its "
         "acceleration is within return_accel_fraction of the limit; limits: the shortest duration from return_min_s "
         "up whose peak acceleration and jerk stay within return_accel_fraction / return_jerk_fraction of the limits",
+    )
+    return_keep_speed: bool = Field(
+        True,
+        description="the return re-plan joins the mission where the ownship's along-path speed, eased onto the "
+        "mission's, carries it (the mission clock moves with it); else T seconds ahead on the mission clock, which "
+        "made a vehicle that passed fast brake back onto the clock and stretched its return",
     )
     # return_timing "limits" measured on the seed-3 battery with offset_weight 2: return p95 12.7 -> 12.2 s, but
     # the peak vehicle jerk reached 5.00 m/s^3 (4.94 with "speed"): off.

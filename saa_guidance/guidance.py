@@ -15,6 +15,13 @@ predictive policy avoids, the clock follows the ownship's projection onto the pa
 the hand-back is a cubic (eq. 4.2) from the current position and velocity to the mission point ``T_ret`` ahead, with
 the mission's velocity there, so position and velocity stay continuous (no jump). While holding, the clock stops.
 The potential field keeps the clock running (the thesis's baseline), which is what makes its return abrupt.
+
+Passing (session 7). While the predictive policy avoids traffic that neither comes at the ownship along the path
+nor crosses it fast (in-trail, hovering, lingering), the search's reference speed along the path is the mission's
+plus ``pass_speed_boost_mps``: the intruder is passed quickly instead of trailed or crept past. The hand-back
+re-plan joins the mission where the ownship's own along-path speed carries it (``return_keep_speed``) and must keep
+well clear of each intruder also held where it is now (``handback_hover_check``): a coasting track's velocity jumps,
+and a return that turns into an intruder still beside or ahead waits until it is passed.
 """
 
 from __future__ import annotations
@@ -86,6 +93,13 @@ class GuidanceOutput:
     reason: Reason
     mission_time_s: float
     hold_cause: str = ""
+
+
+def _hovering(tr: TrackEstimate) -> TrackEstimate:
+    """The track held at its present position (zero velocity, its position covariance only)."""
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = tr.cov_pv[:3, :3]
+    return replace(tr, velocity_mps=np.zeros(3), acceleration_mps2=np.zeros(3), cov_pv=cov, predictions=())
 
 
 class Guidance:
@@ -272,6 +286,22 @@ class Guidance:
         self._pos_hist = {i: h for i, h in self._pos_hist.items() if i in live}
         return out
 
+    def _pass_velocity(self, v_d: np.ndarray, tracks: Sequence[TrackEstimate]) -> np.ndarray:
+        """The mission velocity ``v_d`` (m/s) sped up along itself by ``pass_speed_boost_mps`` (capped at
+        ``pass_max_speed_mps``) when no track comes at the ownship along the path or crosses it fast; else ``v_d``."""
+        pc = self.cfg.predictive
+        sp = float(np.hypot(v_d[0], v_d[1]))
+        if pc.pass_speed_boost_mps <= 0.0 or sp < 1e-6:
+            return v_d
+        u = v_d[:2] / sp
+        for tr in tracks:
+            along = float(tr.velocity_mps[:2] @ u)
+            cross = float(np.hypot(*(tr.velocity_mps[:2] - along * u)))
+            if along < pc.pass_min_along_mps or cross > pc.pass_max_cross_mps:
+                return v_d
+        s_new = max(sp, min(sp + pc.pass_speed_boost_mps, pc.pass_max_speed_mps))
+        return np.array([v_d[0] * s_new / sp, v_d[1] * s_new / sp, v_d[2]])
+
     def _cpa_pending(self, t_ns: int, p: np.ndarray, v_own: np.ndarray, tracks: Sequence[TrackEstimate],
                      miss_m: float) -> bool:
         """True while some intruder has not yet passed its closest approach to the ownship flying ``v_own`` (m/s)
@@ -339,13 +369,25 @@ class Guidance:
             T, grow = pc.return_min_s, 1.1
         else:
             T, grow = float(np.clip(2.0 * e / pc.return_speed_mps, pc.return_min_s, pc.return_max_s)), 1.25
+        p_m, v_m, _ = self.mission.sample(self.tau_s)
+        sp_m = float(np.linalg.norm(v_m))
         while True:
             tau_join = min(self.tau_s + T, self.mission.t_end_s)
+            if pc.return_keep_speed and sp_m > 0.1:
+                # Join where the ownship's own along-path speed, eased onto the mission's, carries it in T: a
+                # vehicle that passed fast (or braked) is not made to brake (or sprint) back onto the mission clock.
+                u = v_m / sp_m
+                arc = 0.5 * (max(float(v @ u), 0.0) + sp_m) * T
+                tau_join = min(self.mission.closest_time(p_m + arc * u, self.tau_s, self.tau_s + 3.0 * T + 5.0),
+                               self.mission.t_end_s)
             p1, v1, _ = self.mission.sample(tau_join)
             ret = CubicSplineTrajectory.from_boundary(p, v, p1, v1, T)
             ts = np.linspace(0.0, T, 21)
             _, rv, ra = ret.sample(ts)
-            ok = (np.linalg.norm(rv, axis=1).max() <= lim.max_speed_mps and
+            # Never faster than the limit, or than the vehicle already is (a return starting at 5.01 m/s against a
+            # 5 m/s limit was stretched to return_max_s).
+            v_cap = max(lim.max_speed_mps, float(np.linalg.norm(v)) + 1e-6)
+            ok = (np.linalg.norm(rv, axis=1).max() <= v_cap and
                   np.linalg.norm(ra, axis=1).max() <= pc.return_accel_fraction * lim.max_accel_mps2)
             if ok and pc.return_timing == "limits":
                 # A cubic's jerk is constant (6 a3); a return that used the whole limit would leave the shaper and
@@ -367,8 +409,12 @@ class Guidance:
         s = self._clock_s - self._return_t0_s
         path = self._return.sample(s + taus)[0]
         commit = self._actuation_latency_s(t_ns, tracks)
-        return probe_path_margin(path[taus >= commit], tracks, t_ns, taus[taus >= commit], self.cfg.volumes, pc,
-                                 now_m=path[0])
+        keep = taus >= commit
+        m = probe_path_margin(path[keep], tracks, t_ns, taus[keep], self.cfg.volumes, pc, now_m=path[0])
+        if pc.handback_hover_check:
+            hover = [_hovering(tr) for tr in tracks]
+            m = min(m, probe_path_margin(path[keep], hover, t_ns, taus[keep], self.cfg.volumes, pc, now_m=path[0]))
+        return m
 
     def _predictive(self, t_ns, dt, p, v, tracks) -> tuple[np.ndarray, Reason]:
         cfg = self.cfg
@@ -403,7 +449,7 @@ class Guidance:
             # The previous choice (not the shaped command) anchors the jerk and commitment terms.
             prev = self.last_choice.velocity_mps if (avoiding and self.last_choice is not None) else self.shaper.v
             lat = self._actuation_latency_s(t_ns, tracks)
-            v_search = clip_velocity(v_d, cfg.limits) if avoiding else v_nom
+            v_search = clip_velocity(self._pass_velocity(v_d, tracks), cfg.limits) if avoiding else v_nom
             choice = choose_velocity(
                 t_ns, p, v, v_search, prev, tracks, lat, cfg.limits, cfg.volumes, cfg.predictive,
                 search_always=avoiding, path_ref=(p_d, v_d), v_pipeline_mps=self.shaper.v,

@@ -46,6 +46,11 @@ offset-path planner tried before the velocity search (:func:`offset_candidates`,
 weight growing with the mission time lost (``progress_lag_s``), a dead band on the offset cost, a well-clear buffer
 the chosen escape must keep when any candidate does (``wc_buffer``: the offset cost pulls the cheapest escape to
 the edge of well clear).
+
+Timing (session 7). ``timing_robust`` (on): a candidate counts as conflict-free only if it also is when it acts at
+once (after the jerk ramp only): the latency is an assumption, and a turn back towards the path beside an intruder
+that was clear only because the ownship "keeps drifting outwards for another 0.5 s" took a vehicle that answered
+sooner into well clear. The pass boost and the hand-back checks live in :class:`saa_guidance.guidance.Guidance`.
 """
 
 from __future__ import annotations
@@ -560,6 +565,15 @@ def choose_velocity(
             off2 = np.maximum(np.sqrt(off2) - cfg.offset_deadband_m, 0.0) ** 2
         cost = cost + cfg.offset_weight * np.mean(off2, axis=1)
     worst = relative_worst(_margin(dh, dv, sh, sv, *wc), now)
+    if cfg.timing_robust:
+        # The same candidates acting at once (after the jerk ramp only): a vehicle that answers sooner than the
+        # assumed latency turns in sooner too, and a turn back towards the path beside the intruder that is clear
+        # only because the ownship "keeps drifting outwards for 0.5 s" is not clear.
+        fast = cfg.timing_robust_share * latency_s + 0.5 * a_h / j_h
+        af = taus >= fast - 1e-9
+        own_f = ownship_positions(p_m, v_mps, cand, taus, fast, a_h, a_z)
+        worst = np.minimum(worst, relative_worst(_margin(*_separations(own_f[:, af], tracks, t_ns, taus[af], cfg,
+                                                                      w_probe), *wc), now))
     ok = worst >= 0.0
     if np.any(ok):
         if cfg.wc_buffer > 0.0 and np.any(worst >= cfg.wc_buffer):

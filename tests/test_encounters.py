@@ -114,6 +114,34 @@ def test_leading_the_autopilot_on_the_return_cuts_the_overshoot_past_the_path():
     assert out[True][1] < out[False][1] - 1.0
 
 
+def _in_trail(v_own: float, v_int: float, t_cpa: float = 20.0, after: float = 25.0):
+    """A slower intruder straight ahead on the path, flying along it (the ownship overtakes)."""
+    t = np.arange(int(round((t_cpa + after) / 0.1)) + 1) * 0.1
+    cpa = np.array([v_own * t_cpa, 0.0, 10.0])
+    intruder = cpa + (t - t_cpa)[:, None] * np.array([v_int, 0.0, 0.0])
+    wp = np.array([[0, 0, 10.0], [v_own * (t_cpa + after + 5), 0, 10.0]])
+    return EncounterSpec(index=0, kind="overtaking", target="phantom4", seed=3, own_speed_mps=v_own, waypoints_m=wp,
+                         intruder_m=intruder, t_cpa_s=t_cpa, closing_speed_nominal_mps=v_own - v_int)
+
+
+def test_a_slow_in_trail_intruder_is_passed_well_clear_instead_of_trailed():
+    # 0.8 m/s closing from behind. Without the pass boost the cheapest conflict-free velocity is the intruder's own
+    # speed: the ownship trails it on the path for the rest of the flight. With it (the default) the search's
+    # reference along-path speed is the mission's + 1.5 m/s, and the ownship steps aside, passes and returns.
+    spec = _in_trail(1.5, 0.7)
+    out = {}
+    for boost in (0.0, None):
+        g = GuidanceConfig.from_mapping({"predictive": {"pass_speed_boost_mps": boost}} if boost is not None else {})
+        r = run_encounter(spec, "predictive", EncounterConfig(), g, keep_series=True)
+        ahead = r["series"]["own_m"][-1, 0] - spec.intruder_m[-1, 0]
+        out[boost] = (r, ahead)
+    trailed, ahead0 = out[0.0]
+    passed, ahead1 = out[None]
+    assert ahead0 < 0.0 and not trailed["lowc"]  # still behind it at the end
+    assert ahead1 > 4.0  # passed
+    assert not passed["lowc"] and passed["returned"] and passed["peak_jerk_mps3"] <= 5.0
+
+
 def test_all_policies_share_one_encounter_and_the_aggregate_keeps_every_encounter():
     cfg = EncounterConfig()
     specs = [_head_on(1.0, 0.3), _head_on(2.5, 3.0)]

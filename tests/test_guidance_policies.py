@@ -490,7 +490,8 @@ def test_the_offset_cost_lets_a_crossing_intruder_pass_instead_of_running_ahead_
     # An intruder overtaking at 30 deg from behind on the right, 0.4 m/s slower along the path: the velocity cost alone
     # picks the cheap small swerve to the left, in front of it, and then keeps running ahead of it (15 m off the
     # path); counting the predicted offset itself, the ownship lets it cross ahead by speed control on the path.
-    old = {"offset_weight": 0.0, "path_candidates": False}  # the defaults until session 4
+    # the defaults until session 4 (the pass boost and the timing-robust probe came in session 7)
+    old = {"offset_weight": 0.0, "path_candidates": False, "pass_speed_boost_mps": 0.0, "timing_robust": False}
     P0, H0 = _fly_delayed(old, [2.0, -13.0, 10.0], [2.6, 1.6, 0.0], 3.0, 30.0)
     assert np.abs(P0[:, 1]).max() > 10.0
     for pred in ({}, {"offset_weight": 2.0}):  # today's defaults (0.5) and a heavier weight
@@ -510,7 +511,8 @@ def test_backing_away_along_the_path_counts_as_offset():
     P, H = _fly_delayed({"offset_weight": 2.0}, [16.0, 0.2, 10.0], [-1.0, 0.0, 0.0], 1.0, 30.0)
     assert H.min() > 2.0
     x_max_so_far = np.maximum.accumulate(P[:, 0])
-    assert np.max(x_max_so_far - P[:, 0]) < 2.0  # never more than 2 m back along the path
+    # never more than ~2 m back along the path (2.16 m since the timing-robust probe, session 7)
+    assert np.max(x_max_so_far - P[:, 0]) < 2.5
     assert P[-1, 0] > 20.0  # passed the intruder (which started 16 m ahead) and went on
 
 
@@ -578,3 +580,54 @@ def test_a_well_clear_buffer_picks_an_escape_that_keeps_it_and_falls_back_to_pla
     ch = [choose(w, near) for w in (0.0, 0.1)]
     assert ch[1].feasible and ch[1].level == 0 and 0.0 <= ch[1].min_margin < 0.1
     np.testing.assert_array_equal(ch[0].velocity_mps, ch[1].velocity_mps)
+
+
+def test_the_hand_back_waits_for_an_intruder_still_ahead_whose_track_says_it_is_leaving():
+    # The ownship flies 5.5 m right of the path beside an intruder 3 m ahead on it, whose coasting track velocity
+    # has jumped to 3 m/s sideways away from the path (the VLP-16 detections drop out at close range). On that
+    # velocity alone the return re-plan onto the path looks clear; held where it is, the intruder is in the way.
+    def run(check: bool, seconds: float):
+        # (no pass boost: at 3.5 m/s the ownship would be past the intruder within the first second)
+        g = _straight_guidance({"handback_hover_check": check, "pass_speed_boost_mps": 0.0})
+        p, v = np.array([10.0, -5.5, 10.0]), np.array([2.0, 0.0, 0.0])
+        q = np.array([13.0, 0.0, 10.0])
+        log = []
+        for k in range(int(seconds / 0.1)):
+            t = k * S // 10
+            out = g.step(t, NavState(t, p, v), [_track(q, [0.0, 3.0, 0.0], t)], t)
+            v = out.velocity_enu_mps
+            p = p + v * 0.1
+            q = q + np.array([0.5, 0.0, 0.0]) * 0.1  # the truth: slow, along the path
+            log.append((out.reason, float(q[0] - p[0]), float(np.hypot(*(q - p)[:2]))))
+        return log
+
+    assert run(False, 1.0)[0][0] == Reason.RETURNING  # the leaving track's prediction clears the return at once
+    assert all(r == Reason.AVOIDING for r, *_ in run(True, 1.0))
+    # Flown on, the ownship hands back only once the intruder is behind it, and the return keeps well clear.
+    log = run(True, 14.0)
+    k = [r for r, *_ in log].index(Reason.RETURNING)
+    assert log[k][1] < 0.0
+    assert min(h for *_, h in log[k:]) >= 4.0
+    trusting = run(False, 14.0)
+    assert min(h for *_, h in trusting) < 4.0  # without the check the return cuts in front of it
+
+
+def test_a_return_starting_at_the_speed_limit_is_not_stretched_to_the_longest_re_plan():
+    # A pass can leave the vehicle a hair above the 5 m/s limit (the lead and the autopilot's overshoot). The
+    # return re-plan used to demand that its whole spline stay under the limit, which its first point never
+    # does: every duration failed and the return took return_max_s (20 s) to cover 5 m.
+    times = {}
+    for speed in (4.9, 5.01):
+        g = _straight_guidance({})
+        p, v = np.array([10.0, 5.0, 10.0]), np.array([speed, 0.0, 0.0])
+        for k in range(200):
+            t = k * S // 10
+            out = g.step(t, NavState(t, p, v), [], t)
+            v = out.velocity_enu_mps
+            p = p + v * 0.1
+            if abs(p[1]) < 0.5 and abs(p[2] - 10.0) < 0.5:
+                break
+        times[speed] = k * 0.1
+        assert out.reason in (Reason.RETURNING, Reason.FOLLOWING)
+    assert times[5.01] < 8.0
+    assert abs(times[5.01] - times[4.9]) < 1.0
