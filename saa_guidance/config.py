@@ -244,13 +244,17 @@ class PredictiveConfig(_Strict):
         description="while avoiding traffic that is not coming at the ownship (every track's velocity along the "
         "path at least pass_min_along_mps), the search's reference along-path speed is the mission's plus this "
         "(capped at pass_max_speed_mps): slow, in-trail and hovering intruders are passed quickly instead of being "
-        "trailed, m/s (0: off)",
+        "trailed, m/s (0: off). 1000 encounters, seed 7, predictive only, against the session-6 defaults (return p95 "
+        "15.7 s, 35 envelope NMACs, dev p95 7.44 m): 1.5 alone 12.6 s, 33, 7.24 m; 1.0: 14.2 s, 34; 2.0: 12.6 s, 34; "
+        "2.5 (cap 5): 13.9 s, 33",
     )
     pass_max_speed_mps: float = Field(4.0, gt=0, description="pass_speed_boost_mps: cap on the boosted speed, m/s")
     pass_max_cross_mps: float = Field(
         1.0, ge=0,
         description="pass_speed_boost_mps: boost only when no track crosses the path faster than this, m/s (a "
-        "crossing intruder is let pass by slowing; speeding up ran ahead of it)",
+        "crossing intruder is let pass by slowing; speeding up ran ahead of it, 4.9 m off the path in the "
+        "hand-built 30 deg overtaking-crossing test). Its price on the seed-7 battery with everything else on: "
+        "return p95 12.6 -> 13.0 s, dev p95 7.50 -> 7.85 m, 29 -> 30 envelope NMACs",
     )
     pass_min_along_mps: float = Field(
         -0.5, description="pass_speed_boost_mps: boost only when every track moves along the path at least this fast, m/s"
@@ -259,16 +263,21 @@ class PredictiveConfig(_Strict):
         True,
         description="the hand-back re-plan must also keep well clear of each intruder held where it is now (a "
         "small multirotor can stop at any time, and a coasting track's velocity jumps): a return that turns into "
-        "an intruder still beside or ahead waits until it is passed",
+        "an intruder still beside or ahead waits until it is passed (seed-7 battery with the pass boost: return p95 "
+        "12.6 -> 12.5 s, envelope NMACs 33 -> 32)",
     )
     timing_robust: bool = Field(
         True,
         description="a conflict-free candidate must also be conflict-free if it acted at once (after the jerk ramp "
         "only, not the sensing-to-actuation latency): a vehicle that answers sooner than assumed must not be "
-        "turned into the intruder by a choice that was clear only on the later response",
+        "turned into the intruder by a choice that was clear only on the later response (the hand-built hovering "
+        "intruder was passed at 3.87 m with the pass boost; 4.15 m with this). Seed-7 battery, against off: return "
+        "p95 12.3 -> 12.6 s, dev p95 7.01 -> 7.50 m, envelope NMACs 28 -> 29, LoWC 471 -> 464",
     )
     timing_robust_share: float = Field(
-        0.0, ge=0, le=1.0, description="timing_robust: the early response acts after this share of the latency, plus the jerk ramp"
+        0.0, ge=0, le=1.0,
+        description="timing_robust: the early response acts after this share of the latency, plus the jerk ramp "
+        "(0.3 on the seed-7 battery: return p95 13.0 s, dev p95 7.61 m, 30 envelope NMACs, as with 0)",
     )
     clear_hold_s: float = Field(0.5, ge=0, description="conflict-free time before handing back to the mission, s")
     response_lag_s: float = Field(
@@ -386,7 +395,8 @@ class PredictiveConfig(_Strict):
         True,
         description="the return re-plan joins the mission where the ownship's along-path speed, eased onto the "
         "mission's, carries it (the mission clock moves with it); else T seconds ahead on the mission clock, which "
-        "made a vehicle that passed fast brake back onto the clock and stretched its return",
+        "made a vehicle that passed fast brake back onto the clock and stretched its return (with the return speed "
+        "fix, seed-7 battery with the pass boost: return p95 12.5 -> 12.3 s, envelope NMACs 32 -> 28)",
     )
     # return_timing "limits" measured on the seed-3 battery with offset_weight 2: return p95 12.7 -> 12.2 s, but
     # the peak vehicle jerk reached 5.00 m/s^3 (4.94 with "speed"): off.

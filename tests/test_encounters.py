@@ -79,7 +79,8 @@ def test_closed_loop_head_on_at_low_closing_speed_predictive_keeps_well_clear_un
     # avoidance and its hand-back take longer than the 10 s this test used to allow. 24 s since session 5: the
     # offset cost (PredictiveConfig.offset_weight 0.5) makes it side-step this slow (1.3 m/s closing) head-on
     # intruder slowly, 4.6 m instead of 6.5 m off the path but 27 s off it instead of 15 s; since session 6 (the
-    # well-clear buffer and the lead on the return) 5.1 m off it for 12.7 s
+    # well-clear buffer and the lead on the return) 5.1 m off it for 12.7 s; since session 7 (the pass boost, the
+    # return at the ownship's own speed) 5.2 m for 10.0 s
     spec = _head_on(1.0, 0.3, after=24.0)
     cfg = EncounterConfig()
     res = {p: run_encounter(spec, p, cfg) for p in ("none", "predictive")}

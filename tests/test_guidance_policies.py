@@ -115,7 +115,8 @@ def test_predictive_avoids_a_hovering_intruder_and_returns_smoothly_onto_the_pat
     assert reasons[-1] == Reason.FOLLOWING  # handed back to the mission
     h_sep = np.array([h for *_, h in log])
     # The offset cost (offset_weight 0.5) alone creeps past closer (3.83 m, the edge of what the probe calls clear);
-    # the well-clear buffer (wc_buffer 0.15) keeps the full 4 m again (4.02 m).
+    # the well-clear buffer (wc_buffer 0.15) keeps the full 4 m again (4.02 m; 4.15 m since the pass boost and the
+    # timing-robust probe, session 7).
     assert h_sep.min() >= 4.0
     v = np.array([vv for _, _, vv, _, _ in log])
     a = np.diff(v, axis=0) / 0.1
@@ -497,7 +498,8 @@ def test_the_offset_cost_lets_a_crossing_intruder_pass_instead_of_running_ahead_
     for pred in ({}, {"offset_weight": 2.0}):  # today's defaults (0.5) and a heavier weight
         P2, H2 = _fly_delayed(pred, [2.0, -13.0, 10.0], [2.6, 1.6, 0.0], 3.0, 30.0)
         # The well-clear buffer (wc_buffer 0.15) costs a small sidestep (1.34 m at 0.5, 0.47 m at 2.0; 0.09 / 0.03 m
-        # without it) and keeps the full well clear (4.44 / 4.75 m; 3.94 / 3.98 m without it).
+        # without it) and keeps the full well clear (4.44 / 4.75 m; 3.94 / 3.98 m without it). Session 7 (the
+        # timing-robust probe): 1.48 / 0.44 m at 4.66 / 4.82 m.
         assert np.abs(P2[:, 1]).max() < 1.5 and np.abs(P2[:, 2] - 10.0).max() < 0.5, pred
         assert H2.min() > 4.0, pred
         assert P2[-1, 0] > 60.0, pred  # and it got on with the mission
