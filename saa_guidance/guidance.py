@@ -371,6 +371,9 @@ class Guidance:
             T, grow = float(np.clip(2.0 * e / pc.return_speed_mps, pc.return_min_s, pc.return_max_s)), 1.25
         p_m, v_m, _ = self.mission.sample(self.tau_s)
         sp_m = float(np.linalg.norm(v_m))
+        # Never faster than the limit, or than the vehicle already is (a return starting at 5.01 m/s against a 5 m/s
+        # limit was stretched to return_max_s).
+        v_cap = max(lim.max_speed_mps, float(np.linalg.norm(v)) + 1e-6)
         while True:
             tau_join = min(self.tau_s + T, self.mission.t_end_s)
             if pc.return_keep_speed and sp_m > 0.1:
@@ -384,9 +387,6 @@ class Guidance:
             ret = CubicSplineTrajectory.from_boundary(p, v, p1, v1, T)
             ts = np.linspace(0.0, T, 21)
             _, rv, ra = ret.sample(ts)
-            # Never faster than the limit, or than the vehicle already is (a return starting at 5.01 m/s against a
-            # 5 m/s limit was stretched to return_max_s).
-            v_cap = max(lim.max_speed_mps, float(np.linalg.norm(v)) + 1e-6)
             ok = (np.linalg.norm(rv, axis=1).max() <= v_cap and
                   np.linalg.norm(ra, axis=1).max() <= pc.return_accel_fraction * lim.max_accel_mps2)
             if ok and pc.return_timing == "limits":
