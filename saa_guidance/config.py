@@ -242,11 +242,11 @@ class PredictiveConfig(_Strict):
     pass_speed_boost_mps: float = Field(
         1.5, ge=0,
         description="while avoiding traffic that is not coming at the ownship (every track's velocity along the "
-        "path at least pass_min_along_mps), the search's reference along-path speed is the mission's plus this "
+        "path at least pass_min_along_mps, none crossing it faster than pass_max_cross_mps), the search's reference along-path speed is the mission's plus this "
         "(capped at pass_max_speed_mps): slow, in-trail and hovering intruders are passed quickly instead of being "
         "trailed, m/s (0: off). 1000 encounters, seed 7, predictive only, against the session-6 defaults (return p95 "
-        "15.7 s, 35 envelope NMACs, dev p95 7.44 m): 1.5 alone 12.6 s, 33, 7.24 m; 1.0: 14.2 s, 34; 2.0: 12.6 s, 34; "
-        "2.5 (cap 5): 13.9 s, 33",
+        "15.7 s, 35 envelope NMACs, dev p95 7.44 m): 1.5 alone 12.6 s, 33, 7.24 m; 1.0: 14.2 s, 34; 2.5 (cap 5): 13.9 "
+        "s, 33; with handback_hover_check on, 2.0: 12.6 s, 34 against 1.5: 12.5 s, 32",
     )
     pass_max_speed_mps: float = Field(4.0, gt=0, description="pass_speed_boost_mps: cap on the boosted speed, m/s")
     pass_max_cross_mps: float = Field(
@@ -277,7 +277,7 @@ class PredictiveConfig(_Strict):
     timing_robust_share: float = Field(
         0.0, ge=0, le=1.0,
         description="timing_robust: the early response acts after this share of the latency, plus the jerk ramp "
-        "(0.3 on the seed-7 battery: return p95 13.0 s, dev p95 7.61 m, 30 envelope NMACs, as with 0)",
+        "(0.3 on the seed-7 battery: return p95 13.0 s and 30 envelope NMACs as with 0, dev p95 7.61 against 7.85 m)",
     )
     clear_hold_s: float = Field(0.5, ge=0, description="conflict-free time before handing back to the mission, s")
     response_lag_s: float = Field(

@@ -565,11 +565,11 @@ def choose_velocity(
             off2 = np.maximum(np.sqrt(off2) - cfg.offset_deadband_m, 0.0) ** 2
         cost = cost + cfg.offset_weight * np.mean(off2, axis=1)
     worst = relative_worst(_margin(dh, dv, sh, sv, *wc), now)
-    if cfg.timing_robust:
+    fast = cfg.timing_robust_share * latency_s + 0.5 * a_h / j_h
+    if cfg.timing_robust and fast < commit - 1e-9:  # (with no latency left the two responses are the same)
         # The same candidates acting at once (after the jerk ramp only): a vehicle that answers sooner than the
         # assumed latency turns in sooner too, and a turn back towards the path beside the intruder that is clear
         # only because the ownship "keeps drifting outwards for 0.5 s" is not clear.
-        fast = cfg.timing_robust_share * latency_s + 0.5 * a_h / j_h
         af = taus >= fast - 1e-9
         own_f = ownship_positions(p_m, v_mps, cand, taus, fast, a_h, a_z)
         worst = np.minimum(worst, relative_worst(_margin(*_separations(own_f[:, af], tracks, t_ns, taus[af], cfg,
