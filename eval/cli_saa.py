@@ -23,6 +23,10 @@ def saa_eval(
     config: Path = typer.Option(None, "--config", help="YAML with optional 'guidance:' and 'encounters:' sections."),
     tracks: Path = typer.Option(None, "--tracks", help="Folder of real drone tracks (default: shared/data/uav_tracks)."),
     tracker: str = typer.Option(None, "--tracker", help="factor_graph (default), cv_kf, thesis_kf or simple_cv."),
+    sensing: str = typer.Option(
+        None, "--sensing", help="detection_model (default: the VLP-16 detection model) or lidar (every sweep "
+        "ray-cast and the perception chain run on the points; about 6x slower).",
+    ),
     examples: int = typer.Option(6, "--examples", min=0, help="Encounters drawn top-down in examples.png."),
     only: str = typer.Option(
         None, "--only", help="Fly only these encounter indices of the N drawn (comma-separated, e.g. 28,69): rerun "
@@ -34,11 +38,13 @@ def saa_eval(
     import time
 
     import yaml
+    from pydantic import ValidationError
     from rich.console import Console
     from rich.table import Table
     from tqdm import tqdm
 
     from eval import encounters as enc
+    from eval.config_files import validation_text
     from hw.errors import ConfigError
     from saa_guidance.config import GuidanceConfig
 
@@ -58,10 +64,12 @@ def saa_eval(
     ecfg_raw = dict(raw.get("encounters") or {})
     if tracker is not None:
         ecfg_raw["tracker"] = tracker
+    if sensing is not None:
+        ecfg_raw["sensing"] = sensing
     try:
         ecfg = enc.EncounterConfig.model_validate(ecfg_raw)
-    except ValueError as err:
-        raise ConfigError(f"{config or 'defaults'}: encounters: {err}") from err
+    except ValidationError as err:
+        raise ConfigError(f"{config or 'defaults'}: encounters: {validation_text(err)}") from err
 
     picked = None
     if only is not None:
@@ -92,7 +100,8 @@ def saa_eval(
         specs = [specs[i] for i in picked]
     n_workers = workers or (os.cpu_count() or 1)
     where = f"Ray ({ray})" if ray is not None else f"{n_workers} process(es)"
-    console.print(f"{len(specs)} encounters x {len(enc.POLICIES)} policies on {where}, tracker {ecfg.tracker}")
+    console.print(f"{len(specs)} encounters x {len(enc.POLICIES)} policies on {where}, tracker {ecfg.tracker}, "
+                  f"sensing {ecfg.sensing}")
     t0 = time.perf_counter()
     with tqdm(total=len(specs), unit="enc") as bar:
         rows = enc.run_battery(specs, ecfg, gcfg, workers=n_workers, ray_address=ray, progress=bar.update)

@@ -1,6 +1,7 @@
 """Closed-loop encounter battery: the ownship flies a waypoint mission through an intruder encounter under each guidance
-policy (none, potential field, predictive), sensing the intruder through the VLP-16 detection model and a tracker, and
-answering its setpoints like an ArduCopter in GUIDED (``eval.autopilot_model``, fitted to the ArduCopter SITL
+policy (none, potential field, predictive), sensing the intruder through the VLP-16 detection model and a tracker
+(or, ``EncounterConfig.sensing="lidar"``, the full simulation: each sweep ray-cast, the perception chain on the points),
+and answering its setpoints like an ArduCopter in GUIDED (``eval.autopilot_model``, fitted to the ArduCopter SITL
 recording: lag, acceleration and jerk limits, the 3 s GUID_TIMEOUT).
 
 Per encounter and policy: minimum 3-D separation, NMAC and loss of well clear, maximum cross-track deviation from the
@@ -106,6 +107,16 @@ class EncounterConfig(_Strict):
     )
     autopilot_substep_s: float = Field(0.02, gt=0, le=0.05, description="autopilot model integration step, s")
     clutter: bool = True
+    sensing: Literal["detection_model", "lidar"] = Field(
+        "detection_model",
+        description="detection_model: the VLP-16 detection model's per-scan draws (saa_perception.detection_model); "
+        "lidar: the full simulation, every 10 Hz sweep ray-cast (eval.sim.lidar: 28 800 firings, the ownship moving "
+        "through the sweep) against the ground and the intruder as a box of its size, and the project's perception "
+        "chain (saa_perception.pipeline.IntruderPipeline: segmentation against the delayed static map, then the "
+        "tracker) on the points; about 6x slower (100 encounters, seed 7, 2 processes: 9.6 min against 1.5 min). "
+        "On those 100: predictive envelope NMACs 10 of 70 through the full chain against 5 with the detection "
+        "model, the potential field's 53 against 56",
+    )
     tracker: Literal["factor_graph", "cv_kf", "thesis_kf", "simple_cv"] = Field(
         "factor_graph", description="the tracking issue's tracker kinds, or the fallback CV filter in this module"
     )
@@ -410,6 +421,64 @@ class _ProjectTracker:
         return self._tracker.step(int(t_ns), detections)
 
 
+class _LidarSensing:
+    """The full LIDAR simulation of one encounter: each sweep ray-cast from the ownship against the ground (z = 0)
+    and the intruder (a box of the target's span and height flying its truth path), then the perception chain."""
+
+    def __init__(self, spec: EncounterSpec, cfg: EncounterConfig, rng: np.random.Generator) -> None:
+        from eval.sim.lidar import sweep_pattern
+        from eval.sim.raycast import FlatGround, MovingBox
+        from eval.sim.scene import SceneBuilder
+        from hw.rig import LidarModel
+        from saa_perception.pipeline import IntruderPipeline
+        from saa_perception.tracking import TrackerConfig
+
+        if cfg.tracker == "simple_cv":
+            raise ConfigError("encounters: sensing 'lidar' runs the project's perception chain, whose tracker kinds "
+                              "are factor_graph, cv_kf and thesis_kf (not simple_cv)")
+        t_truth = np.arange(len(spec.intruder_m)) * cfg.dt_s
+        path = spec.intruder_m
+
+        def intruder_pose(ts):
+            ts = np.atleast_1d(np.asarray(ts, dtype=np.float64))
+            p = np.stack([np.interp(ts, t_truth, path[:, i]) for i in range(3)], axis=1)
+            return np.tile(np.eye(3), (len(ts), 1, 1)), p
+
+        tgt = _detection_model(False).target(spec.target)
+        half = np.array([tgt.span_m / 2.0, tgt.span_m / 2.0, tgt.height_m / 2.0])
+        self.scene = SceneBuilder().build(FlatGround(0.0), seed=spec.seed, intruder=MovingBox(half, intruder_pose))
+        self.model = LidarModel()
+        self.pattern = sweep_pattern(self.model)
+        m, n = cfg.tracker_confirm_m_of_n
+        self.pipe = IntruderPipeline(None, TrackerConfig(kind=cfg.tracker, path_step_s=0.0, confirm_m=m, confirm_n=n))
+        self.rng = rng
+        self.truth = path
+
+    def step(self, k: int, t_ns: int, p_m: np.ndarray, v_mps: np.ndarray) -> tuple[list[TrackEstimate], int]:
+        """The sweep ending at ``t_ns`` (the ownship at ``p_m`` then, flying ``v_mps`` through it): (tracks, number of
+        detections within 1 m of the intruder)."""
+        from eval.sim.lidar import simulate_sweep
+
+        period_ns = self.pattern.period_ns
+        t_end_s = t_ns * 1e-9
+        p = np.asarray(p_m, dtype=np.float64)
+        v = np.asarray(v_mps, dtype=np.float64)
+
+        def pose(ts):
+            ts = np.atleast_1d(np.asarray(ts, dtype=np.float64))
+            T = np.tile(np.eye(4), (len(ts), 1, 1))
+            T[:, :3, 3] = p + (ts - t_end_s)[:, None] * v
+            return T
+
+        scan = simulate_sweep(self.scene, self.pattern, self.model, t_end_s - period_ns * 1e-9, int(t_ns) - period_ns,
+                              pose, self.rng)
+        T_wl = np.eye(4)
+        T_wl[:3, 3] = p
+        st = self.pipe.step(scan, T_wl)
+        hits = sum(float(np.linalg.norm(d.position_world_m - self.truth[k])) < 1.0 for d in st.detections)
+        return list(st.tracks), int(hits)
+
+
 def _make_tracker(cfg: EncounterConfig):
     """The configured tracker; returns (tracker with ``update(t_ns, detections)``, its name)."""
     if cfg.tracker == "simple_cv":
@@ -539,8 +608,9 @@ def run_encounter(
                         position_enu_m=spec.waypoints_m[0] - v0, velocity_enu_mps=v0)
     ap.step(1.0, VelocitySetpoint(v0))
     model = _detection_model(cfg.clutter)
-    tracker, tracker_name = _make_tracker(cfg)
     rng = np.random.default_rng(spec.seed)  # same sensing draws for every policy
+    lidar = _LidarSensing(spec, cfg, rng) if (cfg.sensing == "lidar" and policy != "none") else None
+    tracker, tracker_name = _make_tracker(cfg) if lidar is None else (None, cfg.tracker)
     K = len(spec.intruder_m)
     own = np.zeros((K, 3))
     vel = np.zeros((K, 3))
@@ -561,14 +631,18 @@ def run_encounter(
     for k in range(K):
         t_ns = k * dt_ns
         own[k], vel[k], acc[k] = state.position_enu_m, state.velocity_enu_mps, state.accel_enu_mps2
-        if policy != "none":
+        if lidar is not None:
+            tracks_k, hits = lidar.step(k, t_ns, own[k], vel[k])
+            n_det += hits
+            pending.append((t_ns + delay_ns, t_ns, tracks_k))
+        elif policy != "none":
             dets = model.simulate(spec.intruder_m[k:k + 1], np.array([t_ns], dtype=np.int64), own[k:k + 1], rng,
                                   target=spec.target)[0]
             n_det += sum(d.source != "clutter-sim" for d in dets)
             pending.append((t_ns + delay_ns, t_ns, tracker.update(t_ns, dets)))
-            while pending and pending[0][0] <= t_ns:
-                _, latest_t, latest_tracks = pending.pop(0)
-                latest_t = t_ns  # the tracker output reached guidance now (its tracks keep their scan time)
+        while pending and pending[0][0] <= t_ns:
+            _, latest_t, latest_tracks = pending.pop(0)
+            latest_t = t_ns  # the tracker output reached guidance now (its tracks keep their scan time)
         nav = NavState(t_ns, state.position_enu_m, state.velocity_enu_mps, state.yaw_rad)
         # Before the first tracker output arrives guidance has no track data; give it an empty, fresh picture at
         # start-up only (the sensing pipeline is running, nothing seen yet), not later.

@@ -115,6 +115,21 @@ def test_leading_the_autopilot_on_the_return_cuts_the_overshoot_past_the_path():
     assert out[True][1] < out[False][1] - 1.0
 
 
+def test_the_full_lidar_simulation_senses_through_the_point_cloud_and_the_perception_chain():
+    # sensing="lidar": every 10 Hz sweep is ray-cast (28 800 firings, the ownship moving through it) against the
+    # ground and the intruder's box, and the project's segmentation and tracker run on the points. The slow head-on
+    # above is resolved through it as through the detection model (4.1 m and 5.2 m of horizontal separation).
+    spec = _head_on(1.0, 0.3, after=24.0)
+    cfg = EncounterConfig(sensing="lidar")
+    res = {p: run_encounter(spec, p, cfg) for p in ("none", "predictive")}
+    assert res["none"]["nmac"] and res["none"]["n_detections"] == 0  # unequipped: nothing sensed
+    r = res["predictive"]
+    assert r["n_detections"] > 20  # detections within 1 m of the intruder, from the points themselves
+    assert not r["lowc"] and r["min_sep_h_m"] >= 4.0 and r["returned"] and r["peak_jerk_mps3"] <= 5.0
+    with pytest.raises(ConfigError, match="sensing 'lidar' runs the project's perception chain"):
+        run_encounter(spec, "predictive", EncounterConfig(sensing="lidar", tracker="simple_cv"))
+
+
 def _in_trail(v_own: float, v_int: float, t_cpa: float = 20.0, after: float = 25.0):
     """A slower intruder straight ahead on the path, flying along it (the ownship overtakes)."""
     t = np.arange(int(round((t_cpa + after) / 0.1)) + 1) * 0.1
@@ -273,6 +288,9 @@ def test_saa_eval_rejects_a_bad_config_before_flying(tmp_path):
     assert isinstance(res.exception, ConfigError) and "unknown section(s) ['guidanse']" in str(res.exception)
     res = CliRunner().invoke(app, ["saa-eval", "--encounters", "2", "--out", str(tmp_path / "o"), "--only", "0,5"])
     assert isinstance(res.exception, ConfigError) and "--only: indices must be in 0..1, got '0,5'" in str(res.exception)
+    res = CliRunner().invoke(app, ["saa-eval", "--encounters", "2", "--out", str(tmp_path / "o"), "--sensing", "laser"])
+    assert isinstance(res.exception, ConfigError)
+    assert str(res.exception) == "defaults: encounters: sensing: Input should be 'detection_model' or 'lidar'"
     assert not (tmp_path / "o").exists()
 
 
