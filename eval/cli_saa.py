@@ -25,7 +25,7 @@ def saa_eval(
     tracker: str = typer.Option(None, "--tracker", help="factor_graph (default), cv_kf, thesis_kf or simple_cv."),
     sensing: str = typer.Option(
         None, "--sensing", help="detection_model (default: the VLP-16 detection model) or lidar (every sweep "
-        "ray-cast and the perception chain run on the points; about 6x slower).",
+        "ray-cast and the perception chain run on the points; about 10x slower).",
     ),
     examples: int = typer.Option(6, "--examples", min=0, help="Encounters drawn top-down in examples.png."),
     only: str = typer.Option(

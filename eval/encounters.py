@@ -111,11 +111,12 @@ class EncounterConfig(_Strict):
         "detection_model",
         description="detection_model: the VLP-16 detection model's per-scan draws (saa_perception.detection_model); "
         "lidar: the full simulation, every 10 Hz sweep ray-cast (eval.sim.lidar: 28 800 firings, the ownship moving "
-        "through the sweep) against the ground and the intruder as a box of its size, and the project's perception "
-        "chain (saa_perception.pipeline.IntruderPipeline: segmentation against the delayed static map, then the "
-        "tracker) on the points; about 6x slower (100 encounters, seed 7, 2 processes: 9.6 min against 1.5 min). "
-        "On those 100: predictive envelope NMACs 10 of 70 through the full chain against 5 with the detection "
-        "model, the potential field's 53 against 56",
+        "through the sweep, tilted along its thrust, with the detection model's attitude wobble) against the ground "
+        "and the intruder as a box of its size, and the project's perception chain "
+        "(saa_perception.pipeline.IntruderPipeline: segmentation against the delayed static map, then the tracker) "
+        "on the points; about 10x slower (100 encounters, seed 7, 2 processes: 15.1 min against 1.5 min). On those "
+        "100: predictive envelope NMACs 10 of 70 through the full chain against 5 with the detection model (LoWC "
+        "rate 0.55 against 0.45), the potential field's 52 against 56",
     )
     tracker: Literal["factor_graph", "cv_kf", "thesis_kf", "simple_cv"] = Field(
         "factor_graph", description="the tracking issue's tracker kinds, or the fallback CV filter in this module"
@@ -453,27 +454,48 @@ class _LidarSensing:
         self.pipe = IntruderPipeline(None, TrackerConfig(kind=cfg.tracker, path_step_s=0.0, confirm_m=m, confirm_n=n))
         self.rng = rng
         self.truth = path
+        self.jitter_deg = _detection_model(False).config.attitude_jitter_deg
 
-    def step(self, k: int, t_ns: int, p_m: np.ndarray, v_mps: np.ndarray) -> tuple[list[TrackEstimate], int]:
-        """The sweep ending at ``t_ns`` (the ownship at ``p_m`` then, flying ``v_mps`` through it): (tracks, number of
-        detections within 1 m of the intruder)."""
+    def attitude(self, a_mps2: np.ndarray, yaw_rad: float) -> np.ndarray:
+        """R_world_lidar of a multirotor (LIDAR mounted level on the body): the body z along the thrust (a + g),
+        heading ``yaw_rad``, plus the detection model's per-scan attitude wobble (``attitude_jitter_deg``, roll and
+        pitch). A level, rigid sensor would freeze the beam geometry: an intruder trailed at constant range and
+        height between two beams stayed invisible for ever."""
+        from scipy.spatial.transform import Rotation
+
+        z = np.asarray(a_mps2, dtype=np.float64) + np.array([0.0, 0.0, 9.81])
+        z = z / np.linalg.norm(z)
+        h = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
+        x = h - (h @ z) * z
+        x = x / np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z], axis=1)
+        jitter = self.rng.normal(0.0, math.radians(self.jitter_deg), 2)
+        return R @ Rotation.from_rotvec([jitter[0], jitter[1], 0.0]).as_matrix()
+
+    def step(self, k: int, t_ns: int, p_m: np.ndarray, v_mps: np.ndarray, a_mps2=None,
+             yaw_rad: float = 0.0) -> tuple[list[TrackEstimate], int]:
+        """The sweep ending at ``t_ns`` (the ownship at ``p_m`` then, flying ``v_mps`` through it, accelerating at
+        ``a_mps2`` (tilted accordingly), heading ``yaw_rad``): (tracks, number of detections within 1 m of the
+        intruder)."""
         from eval.sim.lidar import simulate_sweep
 
         period_ns = self.pattern.period_ns
         t_end_s = t_ns * 1e-9
         p = np.asarray(p_m, dtype=np.float64)
         v = np.asarray(v_mps, dtype=np.float64)
+        R = self.attitude(np.zeros(3) if a_mps2 is None else a_mps2, yaw_rad)
 
         def pose(ts):
             ts = np.atleast_1d(np.asarray(ts, dtype=np.float64))
             T = np.tile(np.eye(4), (len(ts), 1, 1))
+            T[:, :3, :3] = R
             T[:, :3, 3] = p + (ts - t_end_s)[:, None] * v
             return T
 
         scan = simulate_sweep(self.scene, self.pattern, self.model, t_end_s - period_ns * 1e-9, int(t_ns) - period_ns,
                               pose, self.rng)
         T_wl = np.eye(4)
-        T_wl[:3, 3] = p
+        T_wl[:3, :3], T_wl[:3, 3] = R, p
         st = self.pipe.step(scan, T_wl)
         hits = sum(float(np.linalg.norm(d.position_world_m - self.truth[k])) < 1.0 for d in st.detections)
         return list(st.tracks), int(hits)
@@ -632,7 +654,7 @@ def run_encounter(
         t_ns = k * dt_ns
         own[k], vel[k], acc[k] = state.position_enu_m, state.velocity_enu_mps, state.accel_enu_mps2
         if lidar is not None:
-            tracks_k, hits = lidar.step(k, t_ns, own[k], vel[k])
+            tracks_k, hits = lidar.step(k, t_ns, own[k], vel[k], acc[k], state.yaw_rad)
             n_det += hits
             pending.append((t_ns + delay_ns, t_ns, tracks_k))
         elif policy != "none":

@@ -116,9 +116,10 @@ def test_leading_the_autopilot_on_the_return_cuts_the_overshoot_past_the_path():
 
 
 def test_the_full_lidar_simulation_senses_through_the_point_cloud_and_the_perception_chain():
-    # sensing="lidar": every 10 Hz sweep is ray-cast (28 800 firings, the ownship moving through it) against the
-    # ground and the intruder's box, and the project's segmentation and tracker run on the points. The slow head-on
-    # above is resolved through it as through the detection model (4.1 m and 5.2 m of horizontal separation).
+    # sensing="lidar": every 10 Hz sweep is ray-cast (28 800 firings, the ownship moving and tilting with its
+    # acceleration through it) against the ground and the intruder's box, and the project's segmentation and
+    # tracker run on the points. The slow head-on above is resolved through it as through the detection model
+    # (6.1 m and 5.2 m of horizontal separation).
     spec = _head_on(1.0, 0.3, after=24.0)
     cfg = EncounterConfig(sensing="lidar")
     res = {p: run_encounter(spec, p, cfg) for p in ("none", "predictive")}
