@@ -454,7 +454,7 @@ class _LidarSensing:
         self.pipe = IntruderPipeline(None, TrackerConfig(kind=cfg.tracker, path_step_s=0.0, confirm_m=m, confirm_n=n))
         self.rng = rng
         self.truth = path
-        self.jitter_deg = _detection_model(False).config.attitude_jitter_deg
+        self.jitter_deg = _detection_model(False).config.attitude_jitter_deg  # the same wobble as the model's
 
     def attitude(self, a_mps2: np.ndarray, yaw_rad: float) -> np.ndarray:
         """R_world_lidar of a multirotor (LIDAR mounted level on the body): the body z along the thrust (a + g),
@@ -472,8 +472,8 @@ class _LidarSensing:
         jitter = self.rng.normal(0.0, math.radians(self.jitter_deg), 2)
         return R @ Rotation.from_rotvec([jitter[0], jitter[1], 0.0]).as_matrix()
 
-    def step(self, k: int, t_ns: int, p_m: np.ndarray, v_mps: np.ndarray, a_mps2=None,
-             yaw_rad: float = 0.0) -> tuple[list[TrackEstimate], int]:
+    def step(self, k: int, t_ns: int, p_m: np.ndarray, v_mps: np.ndarray, a_mps2: np.ndarray,
+             yaw_rad: float) -> tuple[list[TrackEstimate], int]:
         """The sweep ending at ``t_ns`` (the ownship at ``p_m`` then, flying ``v_mps`` through it, accelerating at
         ``a_mps2`` (tilted accordingly), heading ``yaw_rad``): (tracks, number of detections within 1 m of the
         intruder)."""
@@ -483,7 +483,7 @@ class _LidarSensing:
         t_end_s = t_ns * 1e-9
         p = np.asarray(p_m, dtype=np.float64)
         v = np.asarray(v_mps, dtype=np.float64)
-        R = self.attitude(np.zeros(3) if a_mps2 is None else a_mps2, yaw_rad)
+        R = self.attitude(a_mps2, yaw_rad)
 
         def pose(ts):
             ts = np.atleast_1d(np.asarray(ts, dtype=np.float64))
