@@ -445,7 +445,8 @@ class _LidarSensing:
             p = np.stack([np.interp(ts, t_truth, path[:, i]) for i in range(3)], axis=1)
             return np.tile(np.eye(3), (len(ts), 1, 1)), p
 
-        tgt = _detection_model(False).target(spec.target)
+        det_model = _detection_model(False)  # the target sizes and the attitude wobble of the detection model
+        tgt = det_model.target(spec.target)
         half = np.array([tgt.span_m / 2.0, tgt.span_m / 2.0, tgt.height_m / 2.0])
         self.scene = SceneBuilder().build(FlatGround(0.0), seed=spec.seed, intruder=MovingBox(half, intruder_pose))
         self.model = LidarModel()
@@ -454,7 +455,7 @@ class _LidarSensing:
         self.pipe = IntruderPipeline(None, TrackerConfig(kind=cfg.tracker, path_step_s=0.0, confirm_m=m, confirm_n=n))
         self.rng = rng
         self.truth = path
-        self.jitter_deg = _detection_model(False).config.attitude_jitter_deg  # the same wobble as the model's
+        self.jitter_deg = det_model.config.attitude_jitter_deg
 
     def attitude(self, a_mps2: np.ndarray, yaw_rad: float) -> np.ndarray:
         """R_world_lidar of a multirotor (LIDAR mounted level on the body): the body z along the thrust (a + g),
