@@ -363,8 +363,8 @@ def kitti_false_detections(
     kitti: Path, cfg, confirm_scans: int, map_delay_scans: int = 1
 ) -> tuple[list[int], list[float], object]:
     """Detections per scan on the 10 real KITTI scans (a street, no drone), as the detector runs on the drone: with
-    the localizer's map of what earlier scans saw (emulated: the previous scans' points in world, one per 0.2 m
-    voxel, from the scans at least ``map_delay_scans`` old) and the own vehicle excluded (3 m: the car's bonnet is
+    the static map the pipeline keeps (what the detector judged static in earlier scans, in world, one point per
+    0.2 m voxel, from the scans at least ``map_delay_scans`` old) and the own vehicle excluded (3 m: the car's bonnet is
     2.7 m ahead of the scanner). Returns the counts,
     the wall time per scan (s) and the last detector (its ``last`` diagnostics)."""
     import time
@@ -382,7 +382,7 @@ def kitti_false_detections(
         w0 = time.perf_counter()
         counts.append(len(det.detect(scan, T, static_map_world=smap.points if smap.points.shape[0] else None)))
         times.append(time.perf_counter() - w0)
-        smap.add(scan.points_xyz @ T[:3, :3].T + T[:3, 3], T[:3, 3])
+        smap.add(det.last.static_world, T[:3, 3])
     return counts, times, det
 
 
@@ -390,9 +390,9 @@ def sim_flight_detection(
     duration_s: float, seed: int, cfg, use_map: bool = True, map_delay_scans: int = 10, map_radius_m: float = 40.0
 ):
     """Run the detector on a simulated flight with an intruder (``eval.sim.flight``). Per sweep: (t_s, range of the
-    intruder m, returns from it in the sweep, detected, false detections). The localizer's map is emulated from the
-    sweeps at least ``map_delay_scans`` old (kept within ``map_radius_m`` of the ownship) when ``use_map``: a map
-    holding the latest sweeps would hold a slow or hovering intruder too (see :mod:`saa_perception.detection`)."""
+    intruder m, returns from it in the sweep, detected, false detections). The pipeline's static map (what the
+    detector judged static) is kept from the sweeps at least ``map_delay_scans`` old (within ``map_radius_m`` of the
+    ownship) when ``use_map`` (see :mod:`saa_perception.pipeline`)."""
     from eval.sim.config import FlightConfig
     from eval.sim.flight import plan_flight, simulate_flight
     from hw.records import LidarScan
@@ -418,7 +418,7 @@ def sim_flight_detection(
         hit = [d for d in ds if np.linalg.norm(d.position_world_m - p[0]) < 0.6]
         rows.append((tm, float(np.linalg.norm(p[0] - T[:3, 3])), n_ret, bool(hit), len(ds) - len(hit)))
         if use_map:
-            smap.add(pw, T[:3, 3])
+            smap.add(det.last.static_world, T[:3, 3])
     return np.array(rows, dtype=float).reshape(-1, 5)
 
 

@@ -20,10 +20,12 @@ Per scan (world frame = gravity-aligned, z up; the scan's pose ``T_world_lidar``
    ``confirm_gate_m``: one-scan clutter goes, a real intruder costs one scan of latency;
 8. the survivors become detections with a range-dependent covariance (see :meth:`IntruderDetector.covariance`).
 
-Limitation, by design: anything the static map holds is static to this detector. A map that includes the latest
-scans (KISS-ICP adds every scan to its map) also holds a slow or hovering intruder, which then disappears; pass the
-map as it was about a second ago (the evaluation does: ``eval.cli_perception.sim_flight_detection``). The memory of
-step 6 only holds what was seen as *large* structure, so it cannot absorb a drone.
+Limitation, by design: anything the static map holds is static to this detector. A map of every point (KISS-ICP
+adds every scan to its map) also holds a slow or hovering intruder, which then disappears. Build the map from what
+this detector judged static, ``DetectionDiagnostics.static_world`` of each scan (never a drone-sized cluster clear
+of the ground), and pass it as it was about a second ago: ``saa_perception.pipeline.IntruderPipeline`` and
+``eval.cli_perception`` do. The memory of step 6 only holds what was seen as *large* structure, so it cannot
+absorb a drone.
 
 Pure: numpy / scipy, no I/O.
 """
@@ -124,6 +126,10 @@ class DetectionDiagnostics:
     n_detections: int = 0
     segmentation: Segmentation | None = None
     cluster_points_lidar: list[np.ndarray] = field(default_factory=list)
+    # World points (M, 3) of this scan the detector judged static: ground, large planes, clusters too large or too
+    # low for a drone, clusters the memory or the map explain. What a static map may learn from the scan (not the
+    # drone-sized clusters clear of the ground, reported or not, nor what was not classified, beyond max_range_m).
+    static_world: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 class IntruderDetector:
@@ -302,6 +308,7 @@ class IntruderDetector:
         in_big = np.zeros(pw.shape[0], dtype=bool)
         has = lab >= 0
         in_big[has] = big[lab[has]]
+        static = ground | in_big
         diag.n_ground = int(ground.sum())
         diag.n_static_plane = int((in_big & ~ground).sum())
         cand = ~ground & ~in_big & (rng_l <= cfg.max_range_m + cfg.max_extent_m)
@@ -344,16 +351,23 @@ class IntruderDetector:
             static_keys.append(self._keys(ps[large[ls]]))
             cand_ids = np.flatnonzero(ok)
             keep_ids = []
+            explained = np.zeros(C, dtype=bool)
             for k in cand_ids:  # a handful of candidates per scan, each checked as a whole
                 sl = slice(starts[k], starts[k] + counts[k])
                 kp = ps[sl]
                 if self._mem_keys.size and np.mean(self._in_memory(kp, scan_index)) >= cfg.memory_overlap_fraction:
                     rejected["memory"] += 1
+                    explained[k] = True
                     continue
                 if smap is not None and self._map_explained(kp, smap) >= cfg.map_explained_fraction:
                     rejected["map"] += 1
+                    explained[k] = True
                     continue
                 keep_ids.append(k)
+            # Static for a map: too large or too low for a drone, or explained by what is known to be static. A
+            # drone-sized cluster clear of the ground stays out even when it is too small or too far to report: a
+            # hovering intruder first seen at 14 m would otherwise be in the map, hence "static", from then on.
+            static[ci[order]] = (large | low | explained)[ls]
             candidates_now = cen[keep_ids] if keep_ids else candidates_now
             if cfg.confirm_scans == 2:
                 prev = self._prev_candidates
@@ -386,6 +400,7 @@ class IntruderDetector:
                 diag.cluster_points_lidar.append(scan.points_xyz[pts_idx])
         diag.rejected = rejected
         diag.n_detections = len(detections)
+        diag.static_world = pw[static]
         self._prev_candidates = candidates_now
         self._remember(np.concatenate(static_keys), scan_index)
         return detections

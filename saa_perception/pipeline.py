@@ -1,9 +1,12 @@
 """Per-scan perception chain: intruder detection against a delayed static map, then world-frame tracking.
 
-The static map is built here from the scans themselves, placed in the world with the localizer's poses, and held
-back by ``map_delay_scans``: a map that includes the latest scans also holds a slow or hovering intruder, which the
-detector would then call static (see :mod:`saa_perception.detection`). One point per ``map_voxel_m`` voxel, within
-``map_radius_m`` of the ownship, keeps the map bounded.
+The static map is built here from the scans themselves, placed in the world with the localizer's poses. It learns
+only what the detector judged static in each scan (``DetectionDiagnostics.static_world``: ground, large planes,
+clusters too large or too low for a drone, candidates the memory or the map already explain), never a drone-sized
+cluster clear of the ground, reported or not: a map of every point held a hovering intruder from the sweeps before
+it came within the reporting range, and the detector then called it static (see :mod:`saa_perception.detection`).
+The map is also held back by ``map_delay_scans``, against a slow intruder merging for a scan with static
+structure. One point per ``map_voxel_m`` voxel, within ``map_radius_m`` of the ownship, keeps the map bounded.
 
 With a camera (``camera=`` a :class:`~saa_perception.camera_confirm.CameraConfirmer`), frames fed through
 :meth:`IntruderPipeline.add_camera_frame` judge each detection once the nearest frame is known (see
@@ -139,8 +142,7 @@ class IntruderPipeline:
         if scan.n_points:
             smap = self.map.points if self.map.points.shape[0] else None
             dets = self.detector.detect(scan, T_world_lidar, static_map_world=smap, pose_cov=pose_cov)
-            pw = scan.points_xyz @ T_world_lidar[:3, :3].T + T_world_lidar[:3, 3]
-            self.map.add(pw, T_world_lidar[:3, 3])
+            self.map.add(self.detector.last.static_world, T_world_lidar[:3, 3])
         tracks = self.tracker.step(t, dets)
         decided: list[tuple[Detection, CameraConfirmation]] = []
         if self.camera is not None:

@@ -219,3 +219,47 @@ def test_simulator_intruder_crossing_is_tracked_scan_after_scan():
         found.append(len(ds))
     assert found[0] == 0  # the first sweep only proposes (confirm_scans = 2)
     assert sum(found[1:]) >= 8, found
+
+
+def test_a_hovering_intruder_stays_out_of_the_pipelines_static_map():
+    """IntruderPipeline on ray-cast sweeps: the ownship flies at 2.5 m/s towards a Phantom-sized drone hovering at
+    0.3 m above its height (on the +1 deg beam from 23 m to 11.5 m), 25 m ahead. A drone-sized cluster clear of the ground never enters the delayed
+    static map, so the hovering drone is tracked before the pass. (When the map took every point of each scan,
+    the drone's returns from beyond the reporting range were in the map once it came in range: it was "static",
+    first detected after the ownship had passed it, seed-7 encounter 27 of the LIDAR battery.)"""
+    sim_lidar = pytest.importorskip("eval.sim.lidar")
+    from eval.sim.raycast import FlatGround, MovingBox
+    from eval.sim.scene import SceneBuilder
+    from hw.rig import LidarModel
+    from saa_perception.pipeline import IntruderPipeline
+
+    hover = np.array([25.0, 0.3, 5.3])
+
+    def pose(t):
+        t = np.atleast_1d(t)
+        return np.broadcast_to(np.eye(3), (t.size, 3, 3)), np.broadcast_to(hover, (t.size, 3)).copy()
+
+    scene = SceneBuilder().build(FlatGround(0.0), seed=0,
+                                 intruder=MovingBox(np.array([0.175, 0.175, 0.1]), pose, 5.0))
+    model = LidarModel()
+    pat = sim_lidar.sweep_pattern(model)
+    pipe = IntruderPipeline(T_body_lidar=np.eye(4))
+    rng = np.random.default_rng(4)
+
+    def T_at(t):
+        T = np.broadcast_to(np.eye(4), (np.size(t), 4, 4)).copy()
+        T[:, :3, 3] = np.stack([2.5 * np.asarray(t), np.zeros(np.size(t)), np.full(np.size(t), 5.0)], 1)
+        return T
+
+    first = None
+    for k in range(95):  # 9.5 s: the ownship closes to 1.25 m short of the drone
+        t0 = 0.1 * k
+        scan = sim_lidar.simulate_sweep(scene, pat, model, t0, int(t0 * 1e9), T_at, rng)
+        step = pipe.step(scan, T_at(np.array([t0 + 0.05]))[0])
+        near = [tr for tr in step.tracks if tr.confirmed and np.linalg.norm(tr.position_m - hover) < 0.5]
+        if near and first is None:
+            first = float(hover[0] - T_at(np.array([t0 + 0.1]))[0][0, 3])
+        assert all(np.linalg.norm(d.position_world_m - hover) < 0.5 for d in step.detections)  # nothing else
+    assert pipe.map.points.shape[0] > 1000  # the ground did go into the map
+    assert np.min(np.linalg.norm(pipe.map.points - hover, axis=1)) > 1.0  # the drone did not
+    assert first is not None and first >= 10.0, f"first confirmed track {first} m ahead"
