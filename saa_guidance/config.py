@@ -308,6 +308,14 @@ class PredictiveConfig(_Strict):
         "they matter, s",
     )
     close_memory_range_m: float = Field(8.0, ge=0, description="see close_memory_s, m (3-D at the last estimate)")
+    pending_memory_s: float = Field(
+        5.0, ge=0, le=10.0,
+        description="a remembered track whose closest approach (along the mission velocity, predicted miss within "
+        "2 x well clear) is still ahead stays remembered up to this long after its last estimate, s (0: off): lost "
+        "before the pass, an intruder is most likely still there. 1000 encounters, seed 7, against off: envelope "
+        "NMACs 30 -> 29 (none new), LoWC 478 -> 468, dev p95 7.85 -> 7.89 m, return p95 13.0 -> 13.1 s; 10 s: 30 "
+        "(1 new), 465, 7.90 m, 13.4 s",
+    )
     velocity_window_s: float = Field(
         0.0, ge=0, le=5.0,
         description="young-track velocity: a constant-velocity least-squares fit to the track's own position "

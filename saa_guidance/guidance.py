@@ -219,7 +219,9 @@ class Guidance:
         seen inside ``close_memory_range_m`` of the ownship at ``p``, m), extrapolated from their last estimate by the
         probe, whose covariance keeps growing: detection between VLP-16 beams is intermittent, a close intruder
         leaves the vertical field of view, and a track that drops out must not make the intruder disappear
-        mid-manoeuvre. Tentative tracks count from ``tentative_min_hits`` detections, or at once inside
+        mid-manoeuvre. A remembered track whose closest approach (along the mission velocity) is still ahead is
+        kept up to ``pending_memory_s`` after its last estimate: lost before the pass, the intruder is most likely
+        still there. Tentative tracks count from ``tentative_min_hits`` detections, or at once inside
         ``reflex_range_m`` (imminent-threat reflex: position only, the probe's covariance covers the velocity)."""
         pc = self.cfg.predictive
 
@@ -245,7 +247,19 @@ class Guidance:
                 self._memory[tr.track_id] = (tr, max(mem_s, pc.close_memory_s) if close(tr, pc.close_memory_range_m)
                                              else mem_s)
         now_ids = {tr.track_id for tr in tracks}
-        self._memory = {i: (tr, m) for i, (tr, m) in self._memory.items() if (t_ns - tr.t_ns) * 1e-9 <= m}
+        keep = {}
+        pend_s = pc.pending_memory_s
+        v_path = self.mission.sample(self.tau_s)[1] if pend_s > 0.0 else None
+        for i, (tr, m) in self._memory.items():
+            age = (t_ns - tr.t_ns) * 1e-9
+            # Lost before it was passed: an intruder that drops out between two beams while the ownship is still
+            # closing on it is most likely still there (seed-7 LIDAR encounter 23: the track of an intruder 8 m
+            # ahead was deleted, the ownship returned to the path into it, NMAC at 0.38 m). Keep it while its
+            # closest approach along the mission velocity is still ahead (however far), up to pending_memory_s.
+            if age <= m or (i not in now_ids and age <= pend_s and self._cpa_pending(
+                    t_ns, p, v_path, [tr], 2.0 * self.cfg.volumes.well_clear_h_m, horizon_s=np.inf)):
+                keep[i] = (tr, m)
+        self._memory = keep
         return tracks + [tr for i, (tr, _) in self._memory.items() if i not in now_ids]
 
     def _fit_velocities(self, tracks: list[TrackEstimate]) -> list[TrackEstimate]:
@@ -303,11 +317,11 @@ class Guidance:
         return np.array([v_d[0] * s_new / sp, v_d[1] * s_new / sp, v_d[2]])
 
     def _cpa_pending(self, t_ns: int, p: np.ndarray, v_own: np.ndarray, tracks: Sequence[TrackEstimate],
-                     miss_m: float) -> bool:
+                     miss_m: float, horizon_s: float | None = None) -> bool:
         """True while some intruder has not yet passed its closest approach to the ownship flying ``v_own`` (m/s)
-        from ``p`` (m), within the look-ahead and with a predicted horizontal miss (constant velocities) inside
-        ``miss_m`` (m)."""
-        horizon = self.cfg.predictive.lookahead_s
+        from ``p`` (m), within ``horizon_s`` (default the look-ahead) and with a predicted horizontal miss (constant
+        velocities) inside ``miss_m`` (m)."""
+        horizon = self.cfg.predictive.lookahead_s if horizon_s is None else horizon_s
         for tr in tracks:
             age = max((t_ns - tr.t_ns) * 1e-9, 0.0)
             r = (tr.position_m + tr.velocity_mps * age - p)[:2]

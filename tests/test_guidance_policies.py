@@ -195,6 +195,36 @@ def test_a_confirmed_track_that_drops_out_is_still_avoided_within_the_track_memo
         assert reasons[-1] == expect, (mem, reasons)
 
 
+def test_a_track_lost_before_the_pass_is_kept_until_its_closest_approach():
+    """An in-trail intruder 12 m ahead at 1 m/s (the ownship at 2 m/s) is seen for 1 s, then drops out between two
+    beams for good. With pending_memory_s the guidance keeps avoiding it (extrapolated) while its closest approach
+    is still ahead and passes it well clear; with only the 1.5 s track memory it forgets it, turns back onto the
+    path and runs into it. Once the remembered intruder has been passed, it is let go and the ownship returns."""
+    runs = {}
+    for pend in (10.0, 0.0):
+        g = _straight_guidance({"pending_memory_s": pend})
+        p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
+        q, u = np.array([12.0, 0.3, 10.0]), np.array([1.0, 0.0, 0.0])
+        reasons, remembered, sep = [], [], []
+        for k in range(200):
+            t = k * S // 10
+            tr = [_track(q + u * k * 0.1, u, t)] if k <= 10 else []
+            out = g.step(t, NavState(t, p, v), tr, t)
+            v = out.velocity_enu_mps  # a vehicle that follows its setpoints exactly
+            p = p + v * 0.1
+            reasons.append(out.reason)
+            remembered.append(bool(g.last_tracks))
+            sep.append(float(np.hypot(*(q + u * (k + 1) * 0.1 - p)[:2])))
+        runs[pend] = (reasons, remembered, min(sep))
+    reasons, remembered, sep = runs[10.0]
+    assert all(remembered[11:100]), "forgotten before the pass"
+    assert sep > 4.0, sep  # the unseen intruder is passed outside well clear
+    assert reasons[-1] in (Reason.FOLLOWING, Reason.RETURNING) and not remembered[-1]  # let go after the pass
+    reasons0, remembered0, sep0 = runs[0.0]
+    assert not any(remembered0[30:]) and Reason.RETURNING in reasons0[20:40]  # forgotten 1.5 s after the last
+    assert sep0 < 2.0, sep0  # ... and then run into: an NMAC
+
+
 def test_vertical_channel_is_shaped_to_its_own_lower_acceleration_limit():
     from saa_guidance.config import VehicleLimits
     from saa_guidance.follower import CommandShaper
