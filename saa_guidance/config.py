@@ -313,7 +313,7 @@ class PredictiveConfig(_Strict):
         description="a remembered track whose closest approach (along the mission velocity, predicted miss within "
         "2 x well clear) is still ahead stays remembered up to this long after its last estimate, s (0: off): lost "
         "before the pass, an intruder is most likely still there. 1000 encounters, seed 7, against off: envelope "
-        "NMACs 30 -> 29 (none new), LoWC 478 -> 468, dev p95 7.85 -> 7.89 m, return p95 13.0 -> 13.1 s; 10 s: 30 "
+        "NMACs 30 -> 29 (none new), LoWC 478 -> 469, dev p95 7.85 -> 7.89 m, return p95 13.0 -> 13.1 s; 10 s: 30 "
         "(1 new), 465, 7.90 m, 13.4 s",
     )
     velocity_window_s: float = Field(
