@@ -249,7 +249,7 @@ class Guidance:
         now_ids = {tr.track_id for tr in tracks}
         keep = {}
         pend_s = pc.pending_memory_s
-        v_path = self.mission.sample(self.tau_s)[1] if pend_s > 0.0 else None
+        v_path = self.mission.sample(self.tau_s)[1] if (pend_s > 0.0 and self._memory) else None
         for i, (tr, m) in self._memory.items():
             age = (t_ns - tr.t_ns) * 1e-9
             # Lost before it was passed: an intruder that drops out between two beams while the ownship is still

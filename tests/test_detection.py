@@ -222,9 +222,9 @@ def test_simulator_intruder_crossing_is_tracked_scan_after_scan():
 
 
 def test_a_hovering_intruder_stays_out_of_the_pipelines_static_map():
-    """IntruderPipeline on ray-cast sweeps: the ownship flies at 2.5 m/s towards a Phantom-sized drone hovering at
-    0.3 m above its height (on the +1 deg beam from 23 m to 11.5 m), 25 m ahead. A drone-sized cluster clear of the ground never enters the delayed
-    static map, so the hovering drone is tracked before the pass. (When the map took every point of each scan,
+    """IntruderPipeline on ray-cast sweeps: the ownship flies at 2.5 m/s towards a Phantom-sized drone hovering
+    25 m ahead, 0.3 m above its height (on the +1 deg beam from 23 m to 11.5 m). A drone-sized cluster clear of the
+    ground never enters the delayed static map, so the hovering drone is tracked before the pass. (When the map took every point of each scan,
     the drone's returns from beyond the reporting range were in the map once it came in range: it was "static",
     first detected after the ownship had passed it, seed-7 encounter 27 of the LIDAR battery.)"""
     sim_lidar = pytest.importorskip("eval.sim.lidar")
