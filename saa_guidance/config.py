@@ -154,10 +154,16 @@ class PredictiveConfig(_Strict):
         "escape that merely stays ahead of an overtaking intruder (NMAC kept, well clear never regained) wins for ever",
     )
     progress_weight: float = Field(
-        3.0, ge=0,
+        7.0, ge=0,
         description="extra weight on falling behind the nominal along-track speed (else it stops in front of a "
         "hovering intruder for ever; in-trail traffic at half the speed or more has its own speed-matched "
-        "candidate)",
+        "candidate). 3 until session 10, when the slow encounters' long excursions were traced to it: braking or "
+        "creeping sideways at the mission speed in front of a slow or hovering intruder was cheaper than "
+        "sidestepping and passing. 1000 encounters, seed 7, predictive only, against 3 (envelope NMACs 29, LoWC "
+        "469, return p95 13.1 s, dev p95 7.89 m; potential field 12.2 s / 7.91 m): 5: 28 (none new), 460, 12.0 s, "
+        "7.81 m; 6: 28, 463, 11.6 s, 7.61 m; 7: 28 (2 new, 3 fixed), 459, 11.2 s, 7.65 m; 10: 30, 460, 11.1 s, "
+        "7.66 m. 400 encounters, seed 11, 3 -> 7: envelope NMACs 16 -> 15 of 271, LoWC rate 0.477 -> 0.470, return "
+        "p95 13.9 -> 11.8 s (potential field 12.5 s), dev p95 7.63 -> 7.68 m (7.87 m)",
     )
     progress_lag_s: float = Field(
         0.0, ge=0,

@@ -159,6 +159,21 @@ def test_a_slow_in_trail_intruder_is_passed_well_clear_instead_of_trailed():
     assert not passed["lowc"] and passed["returned"] and passed["peak_jerk_mps3"] <= 5.0
 
 
+def test_slow_encounters_are_passed_instead_of_waited_out_in_front_of_the_intruder(shared_data):
+    # Three of the seed-7 battery's longest excursions at the session-9 progress weight (3): a slow crossing (37)
+    # and two slow overtakes (326, 791). With braking or creeping sideways at the mission speed cheaper than a
+    # sidestep, the ownship was 17-19 s off the path; at today's weight (7) it steps aside and passes in 9-11 s,
+    # still outside well clear (session 10: 9.3 / 11.0 / 9.3 s against 17.7 / 18.9 / 17.2 s).
+    specs = generate_encounters(1000, 7, real_tracks=load_uav_tracks(shared_data / "uav_tracks", 0.1))
+    old = GuidanceConfig.from_mapping({"predictive": {"progress_weight": 3.0}})
+    for i in (37, 326, 791):
+        now = run_encounter(specs[i], "predictive", EncounterConfig())
+        before = run_encounter(specs[i], "predictive", EncounterConfig(), old)
+        assert before["return_time_s"] > 15.0, (i, before["return_time_s"])
+        assert now["return_time_s"] < 12.0 and not now["lowc"] and now["returned"], (i, now["return_time_s"])
+        assert now["peak_jerk_mps3"] <= 5.0
+
+
 def test_all_policies_share_one_encounter_and_the_aggregate_keeps_every_encounter():
     cfg = EncounterConfig()
     specs = [_head_on(1.0, 0.3), _head_on(2.5, 3.0)]

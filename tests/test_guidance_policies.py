@@ -205,7 +205,7 @@ def test_a_track_lost_before_the_pass_is_kept_until_its_closest_approach():
         g = _straight_guidance({"pending_memory_s": pend})
         p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
         q, u = np.array([12.0, 0.3, 10.0]), np.array([1.0, 0.0, 0.0])
-        reasons, remembered, sep = [], [], []
+        reasons, remembered, sep, behind = [], [], [], []
         for k in range(200):
             t = k * S // 10
             tr = [_track(q + u * k * 0.1, u, t)] if k <= 10 else []
@@ -215,12 +215,13 @@ def test_a_track_lost_before_the_pass_is_kept_until_its_closest_approach():
             reasons.append(out.reason)
             remembered.append(bool(g.last_tracks))
             sep.append(float(np.hypot(*(q + u * (k + 1) * 0.1 - p)[:2])))
-        runs[pend] = (reasons, remembered, min(sep))
-    reasons, remembered, sep = runs[10.0]
-    assert all(remembered[11:100]), "forgotten before the pass"
+            behind.append(float((q + u * (k + 1) * 0.1 - p) @ u) < 0.0)
+        runs[pend] = (reasons, remembered, min(sep), behind.index(True) if any(behind) else len(behind))
+    reasons, remembered, sep, k_pass = runs[10.0]
+    assert k_pass < 150 and all(remembered[11:k_pass]), "forgotten before the pass"
     assert sep > 4.0, sep  # the unseen intruder is passed outside well clear
     assert reasons[-1] in (Reason.FOLLOWING, Reason.RETURNING) and not remembered[-1]  # let go after the pass
-    reasons0, remembered0, sep0 = runs[0.0]
+    reasons0, remembered0, sep0, _ = runs[0.0]
     assert not any(remembered0[30:]) and Reason.RETURNING in reasons0[20:40]  # forgotten 1.5 s after the last
     assert sep0 < 2.0, sep0  # ... and then run into: an NMAC
 
@@ -529,8 +530,9 @@ def test_the_offset_cost_lets_a_crossing_intruder_pass_instead_of_running_ahead_
         P2, H2 = _fly_delayed(pred, [2.0, -13.0, 10.0], [2.6, 1.6, 0.0], 3.0, 30.0)
         # The well-clear buffer (wc_buffer 0.15) costs a small sidestep (1.34 m at 0.5, 0.47 m at 2.0; 0.09 / 0.03 m
         # without it) and keeps the full well clear (4.44 / 4.75 m; 3.94 / 3.98 m without it). Session 7 (the
-        # timing-robust probe): 1.48 / 0.44 m at 4.66 / 4.82 m.
-        assert np.abs(P2[:, 1]).max() < 1.5 and np.abs(P2[:, 2] - 10.0).max() < 0.5, pred
+        # timing-robust probe): 1.48 / 0.44 m at 4.66 / 4.82 m. Session 10 (progress_weight 3 -> 7: slowing down
+        # costs more, so it sidesteps a little further instead): 2.05 / 1.05 m at 4.73 / 4.82 m.
+        assert np.abs(P2[:, 1]).max() < 2.5 and np.abs(P2[:, 2] - 10.0).max() < 0.5, pred
         assert H2.min() > 4.0, pred
         assert P2[-1, 0] > 60.0, pred  # and it got on with the mission
     assert H0.min() > 3.9
@@ -585,8 +587,10 @@ def test_a_progress_weight_growing_with_the_lost_time_gets_past_a_hovering_intru
     # With a heavy offset cost, stopping in front of a hovering intruder on the path is the cheapest conflict-free
     # plan for ever; a progress weight that grows with the mission time lost ends the wait.
     q = [20.0, 0.3, 10.0]
-    P0, _ = _fly_delayed({"offset_weight": 2.0, "progress_lag_s": 0.0}, q, [0, 0, 0], 1.5, 40.0)
-    P6, H6 = _fly_delayed({"offset_weight": 2.0, "progress_lag_s": 6.0}, q, [0, 0, 0], 1.5, 40.0)
+    # (at the progress weight of sessions 4-9, 3; today's heavier default alone already gets past it)
+    old = {"offset_weight": 2.0, "progress_weight": 3.0}
+    P0, _ = _fly_delayed({**old, "progress_lag_s": 0.0}, q, [0, 0, 0], 1.5, 40.0)
+    P6, H6 = _fly_delayed({**old, "progress_lag_s": 6.0}, q, [0, 0, 0], 1.5, 40.0)
     assert P0[:, 0].max() < 17.0  # never passes it
     assert P6[-1, 0] > 30.0 and H6.min() > 3.5  # passes it (closer than well clear after waiting at its edge)
 
