@@ -114,9 +114,9 @@ class EncounterConfig(_Strict):
         "through the sweep, tilted along its thrust, with the detection model's attitude wobble) against the ground "
         "and the intruder as a box of its size, and the project's perception chain "
         "(saa_perception.pipeline.IntruderPipeline: segmentation against the delayed static map, then the tracker) "
-        "on the points; about 10x slower (100 encounters, seed 7, 2 processes: 15.1 min against 1.5 min). On those "
-        "100: predictive envelope NMACs 10 of 70 through the full chain against 5 with the detection model (LoWC "
-        "rate 0.55 against 0.45), the potential field's 52 against 56",
+        "on the points; about 6x slower (100 encounters, seed 7, 2 processes: 448 s, against 694 s for 1000 with "
+        "the detection model). On those 100 (session 10): predictive envelope NMACs 8 of 70 through the full chain "
+        "against 5 with the detection model (LoWC rate 0.51 against 0.42), the potential field's 51 against 56",
     )
     tracker: Literal["factor_graph", "cv_kf", "thesis_kf", "simple_cv"] = Field(
         "factor_graph", description="the tracking issue's tracker kinds, or the fallback CV filter in this module"
