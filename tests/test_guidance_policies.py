@@ -587,7 +587,7 @@ def test_a_progress_weight_growing_with_the_lost_time_gets_past_a_hovering_intru
     # With a heavy offset cost, stopping in front of a hovering intruder on the path is the cheapest conflict-free
     # plan for ever; a progress weight that grows with the mission time lost ends the wait.
     q = [20.0, 0.3, 10.0]
-    # (at the progress weight of sessions 4-9, 3; today's heavier default alone already gets past it)
+    # (at the earlier progress weight, 3: today's heavier default alone already gets past it, 4.69 m clear)
     old = {"offset_weight": 2.0, "progress_weight": 3.0}
     P0, _ = _fly_delayed({**old, "progress_lag_s": 0.0}, q, [0, 0, 0], 1.5, 40.0)
     P6, H6 = _fly_delayed({**old, "progress_lag_s": 6.0}, q, [0, 0, 0], 1.5, 40.0)
