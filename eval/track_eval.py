@@ -452,7 +452,9 @@ def tracker_configs(cfg: EvalConfig, cv_q: float, fg_q: float | None = None) -> 
         "factor_graph": TrackerConfig(
             kind="factor_graph", q_jerk=q, lag_s=cfg.lag_s, nominal_dt_s=1.0 / cfg.rate_hz, **common
         ),
-        "thesis_kf": TrackerConfig(kind="thesis_kf", nominal_dt_s=1.0 / cfg.rate_hz, gate_prob=1.0, **common),
+        "thesis_kf": TrackerConfig(
+            kind="thesis_kf", nominal_dt_s=1.0 / cfg.rate_hz, gate_prob=1.0, max_innovation_m=math.inf, **common
+        ),
         "cv_kf": TrackerConfig(kind="cv_kf", cv_q=cv_q, **common),
         "hold_last": TrackerConfig(kind="hold_last", **common),
     }

@@ -160,13 +160,15 @@ def test_a_slow_in_trail_intruder_is_passed_well_clear_instead_of_trailed():
 
 
 def test_slow_encounters_are_passed_instead_of_waited_out_in_front_of_the_intruder(shared_data):
-    # Three of the seed-7 battery's longest excursions at the session-9 progress weight (3): a slow crossing (37)
-    # and two slow overtakes (326, 791). With braking or creeping sideways at the mission speed cheaper than a
-    # sidestep, the ownship was 17-19 s off the path; at today's weight (7) it steps aside and passes in 9-11 s,
-    # still outside well clear (session 10: 9.3 / 11.0 / 9.3 s against 17.7 / 18.9 / 17.2 s).
+    # Three of the seed-7 battery's longest excursions at the session-9 progress weight (3): two slow overtakes
+    # (326, 791) and a real-track intruder the ownship braked and waited in front of (798). With braking or creeping
+    # sideways at the mission speed cheaper than a sidestep, the ownship was 17-19 s off the path; at today's weight
+    # (7) it steps aside and passes in 9-11 s, still outside well clear (session 11: 11.0 / 9.3 / 9.7 s against
+    # 18.9 / 17.2 / 17.1 s). Session 10 had the slow crossing 37 in place of 798; with the tracker's metric gate
+    # (max_innovation_m) its track takes other detections, and at the old weight it is now back in 12.6 s.
     specs = generate_encounters(1000, 7, real_tracks=load_uav_tracks(shared_data / "uav_tracks", 0.1))
     old = GuidanceConfig.from_mapping({"predictive": {"progress_weight": 3.0}})
-    for i in (37, 326, 791):
+    for i in (326, 791, 798):
         now = run_encounter(specs[i], "predictive", EncounterConfig())
         before = run_encounter(specs[i], "predictive", EncounterConfig(), old)
         assert before["return_time_s"] > 15.0, (i, before["return_time_s"])

@@ -202,6 +202,37 @@ def test_clutter_never_confirms_and_does_not_steal_the_target():
     assert confirmed_ids == {1}
 
 
+@pytest.mark.parametrize(("kind", "extra"), [("factor_graph", {}), ("hold_last", {"hold_q": 4.0}), ("cv_kf", {"cv_q": 10.0})])
+@pytest.mark.parametrize("cap_m", [math.inf, 4.0])
+def test_a_coasting_track_does_not_take_clutter_metres_away(kind, extra, cap_m):
+    """A young track coasts 0.7 s; its covariance is then metres wide, and a clutter detection 5 m from its
+    prediction lies well inside the chi-square gate. Without the metric bound the track takes it and jumps 5 m (seed-7
+    battery encounter 360: the track then ran off at 9 m/s, and the intruder went untracked into an NMAC); with it, the
+    clutter starts its own track, and the target, back the next scan, re-acquires the old one."""
+    from saa_perception.tracking.hypothesiser import MahalanobisGNN
+
+    cfg = TrackerConfig(kind=kind, max_innovation_m=cap_m, **extra)
+    tr = build_tracker(cfg)
+    v = np.array([2.0, 0.0, 0.0])
+    for k in range(14):
+        t = 0.1 * (k + 1)
+        tr.step(int(round(t * NS)), [det(t, v * t)] if k < 8 else [])
+    t_ns = int(1.5 * NS)
+    est = tr.tracks[0].estimator
+    z_pred, _ = est.predict_position(t_ns)
+    clutter = det(1.5, z_pred + [0.0, 5.0, 0.0], sigma=0.15)
+    d2, _ = MahalanobisGNN(cfg.gate_prob).distances(t_ns, [est], [clutter])
+    assert d2[0, 0] < MahalanobisGNN(cfg.gate_prob).gate  # the chi-square gate alone would allow the pairing
+    mine = {e.track_id: e for e in tr.step(t_ns, [clutter])}
+    if math.isinf(cap_m):
+        assert np.linalg.norm(mine[1].position_m - z_pred) > 4.5 and len(mine) == 1  # taken: the track jumped
+        return
+    assert len(mine) == 2 and mine[1].status == "coasting"
+    assert np.allclose(mine[1].position_m, z_pred)
+    back = {e.track_id: e for e in tr.step(int(1.6 * NS), [det(1.6, v * 1.6)])}
+    assert back[1].status == "confirmed" and np.linalg.norm(back[1].position_m - v * 1.6) < 0.5
+
+
 def test_two_targets_keep_their_ids():
     tr = build_tracker(TrackerConfig(kind="cv_kf"))
     for k in range(50):

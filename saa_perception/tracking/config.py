@@ -41,6 +41,13 @@ class TrackerConfig(BaseModel):
     cv_q: float = Field(0.3, gt=0, description="CV KF white-acceleration density, m^2/s^3")
     hold_q: float = Field(1.0, gt=0, description="hold-last covariance growth, m^2/s")
     gate_prob: float = Field(0.99999, gt=0, le=1, description="chi-square gate probability; 1 = no gate")
+    max_innovation_m: float = Field(
+        4.0,
+        gt=0,
+        description="largest distance (m) between a track's prediction and a detection it may take, whatever its "
+        "covariance: a coasting track's chi-square gate grows to metres and would take clutter that far away "
+        "(inf: chi-square gate only)",
+    )
     confirm_m: int = Field(3, ge=1)
     confirm_n: int = Field(4, ge=1)
     max_coast_s: float = Field(1.5, gt=0)
@@ -88,7 +95,7 @@ def build_tracker(config: TrackerConfig | None = None) -> Tracker:
 
     return Tracker(
         factory,
-        hypothesiser=MahalanobisGNN(cfg.gate_prob),
+        hypothesiser=MahalanobisGNN(cfg.gate_prob, cfg.max_innovation_m),
         initiator=MofNInitiator(cfg.confirm_m, cfg.confirm_n),
         deleter=TrackDeleter(cfg.max_coast_s, cfg.max_pos_sigma_m),
         horizons_s=cfg.horizons_s,

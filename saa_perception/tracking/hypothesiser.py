@@ -4,10 +4,17 @@ For track ``i`` and detection ``j`` at the scan time: ``d2_ij = nu^T S^-1 nu`` w
 ``S = H P_i- H^T + R_j``. Pairs with ``d2 > gate`` (chi-square, 3 dof, ``gate_prob``) are impossible; the rest are
 assigned one-to-one minimising the summed ``d2 + ln det S`` (the negative log-likelihood up to a constant, so a
 diffuse coasting track does not win every detection merely by being wide) with ``scipy.optimize.linear_sum_assignment``.
+
+The gate is also bounded in metres (``max_innovation_m``, the classic maximum gate size): a coasting track's covariance
+grows to metres, and its 5-sigma gate with it (at 1.9 m per axis it reaches 9.7 m), wide enough to take clutter or
+another object metres away and run off after it, leaving the target untracked. A detection farther than that from the
+prediction starts its own track instead; when it is the target after a hard manoeuvre, the new track confirms and the
+old one coasts out.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -23,9 +30,10 @@ __all__ = ["MahalanobisGNN"]
 class MahalanobisGNN:
     """Hypothesiser: ``associate(t_ns, estimators, detections) -> [(track_index, detection_index), ...]``."""
 
-    def __init__(self, gate_prob: float = 0.999) -> None:
+    def __init__(self, gate_prob: float = 0.999, max_innovation_m: float = math.inf) -> None:
         # gate_prob = 1: no gate (every pairing allowed; the thesis filter ran that way)
         self.gate = float(chi2.ppf(gate_prob, 3)) if gate_prob < 1.0 else float("inf")
+        self.max_innovation_m2 = max_innovation_m**2
 
     def distances(self, t_ns: int, estimators: Sequence[StateEstimator], detections: Sequence[Detection]):
         """(T, D) squared Mahalanobis distances and (T, D) association costs (inf outside the gate)."""
@@ -38,7 +46,7 @@ class MahalanobisGNN:
                 L = np.linalg.cholesky(S)
                 w = np.linalg.solve(L, nu)
                 d2[i, j] = float(w @ w)
-                if d2[i, j] <= self.gate:
+                if d2[i, j] <= self.gate and float(nu @ nu) <= self.max_innovation_m2:
                     cost[i, j] = d2[i, j] + 2.0 * float(np.sum(np.log(np.diag(L))))
         return d2, cost
 
