@@ -322,6 +322,15 @@ class PredictiveConfig(_Strict):
         "NMACs 30 -> 29 (none new), LoWC 478 -> 469, dev p95 7.85 -> 7.89 m, return p95 13.0 -> 13.1 s; 10 s: 30 "
         "(1 new), 465, 7.90 m, 13.4 s",
     )
+    supersede_radius_m: float = Field(
+        0.0, ge=0,
+        description="a remembered track is forgotten once a confirmed track, updated by a detection at its own time, "
+        "lies within this distance (m) of where the remembered one extrapolates to (constant velocity): the tracker "
+        "has the intruder again under a new id, and the lost copy, with its metres-wide covariance, would only make "
+        "the ownship avoid one intruder twice (0: never). Off by default: 1000 encounters, seed 7, 4 m against off: "
+        "envelope NMACs 26 -> 27 (1 new, none fixed), LoWC 457 -> 460, dev p95 7.65 -> 7.51 m, return p95 11.2 -> "
+        "11.1 s (seed-7 encounter 34: 11.5 -> 5.3 m off the path); a lost copy kept is the conservative side",
+    )
     velocity_window_s: float = Field(
         0.0, ge=0, le=5.0,
         description="young-track velocity: a constant-velocity least-squares fit to the track's own position "

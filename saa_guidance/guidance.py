@@ -259,6 +259,14 @@ class Guidance:
             if age <= m or (i not in now_ids and age <= pend_s and self._cpa_pending(
                     t_ns, p, v_path, [tr], 2.0 * self.cfg.volumes.well_clear_h_m, horizon_s=np.inf)):
                 keep[i] = (tr, m)
+        if pc.supersede_radius_m > 0.0:
+            # Re-acquired under a new id: a confirmed track just updated where a lost one extrapolates to.
+            fresh = [tr.position_m for tr in tracks if tr.confirmed and tr.t_last_detection_ns == tr.t_ns]
+            for i in [i for i in keep if i not in now_ids and fresh]:
+                tr = keep[i][0]
+                at = tr.position_m + tr.velocity_mps * ((t_ns - tr.t_ns) * 1e-9)
+                if min(float(np.linalg.norm(f - at)) for f in fresh) <= pc.supersede_radius_m:
+                    del keep[i]
         self._memory = keep
         return tracks + [tr for i, (tr, _) in self._memory.items() if i not in now_ids]
 

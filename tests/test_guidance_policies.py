@@ -226,6 +226,41 @@ def test_a_track_lost_before_the_pass_is_kept_until_its_closest_approach():
     assert sep0 < 2.0, sep0  # ... and then run into: an NMAC
 
 
+def test_a_lost_track_is_forgotten_once_the_tracker_has_the_intruder_again_under_a_new_id():
+    """A hovering intruder 10 m ahead: its first track (id 1, young, with the sideways velocity a young track's
+    estimate jumps to) is deleted by the tracker after 0.4 s, and a new track (id 2) confirms on it 0.3 s later.
+    The lost copy is remembered (pending memory: its closest approach is still ahead) until then; once id 2, fresh
+    from a detection, lies within supersede_radius_m of where id 1 extrapolates to, id 1 is dropped. With the
+    radius 0 the guidance avoids both, one of them a phantom drifting sideways with a metres-wide covariance (seed-7
+    battery encounter 34 ended 11.5 m off the path that way). A confirmed track 6 m away is another object and
+    supersedes nothing."""
+    from dataclasses import replace
+
+    q = np.array([10.0, 0.0, 10.0])
+
+    def run(radius, second_at):
+        g = _straight_guidance({"supersede_radius_m": radius})
+        p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
+        seen = []
+        for k in range(12):
+            t = k * S // 10
+            if k <= 3:
+                tr = [_track(q, [0.0, 1.0, 0.0], t, sigma_v=1.0)]
+            elif k >= 7:
+                tr = [replace(_track(second_at, [0.0, 0.0, 0.0], t), track_id=2)]
+            else:
+                tr = []
+            g.step(t, NavState(t, p + v * k * 0.1, v), tr, t)
+            seen.append(sorted(x.track_id for x in g.last_tracks))
+        return seen
+
+    seen = run(4.0, q)
+    assert seen[5] == [1]  # lost, still remembered
+    assert seen[7:] == [[2]] * 5  # re-acquired as id 2: the copy is gone
+    assert run(0.0, q)[7:] == [[1, 2]] * 5  # without the rule the lost copy is avoided as well
+    assert run(4.0, q + [0.0, 6.0, 0.0])[7:] == [[1, 2]] * 5  # a track 6 m away is not the lost one
+
+
 def test_vertical_channel_is_shaped_to_its_own_lower_acceleration_limit():
     from saa_guidance.config import VehicleLimits
     from saa_guidance.follower import CommandShaper
