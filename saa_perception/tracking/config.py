@@ -46,7 +46,8 @@ class TrackerConfig(BaseModel):
         gt=0,
         description="largest distance (m) between a track's prediction and a detection it may take, whatever its "
         "covariance: a coasting track's chi-square gate grows to metres and would take clutter that far away "
-        "(inf: chi-square gate only)",
+        "(inf: chi-square gate only). Battery, 1000 encounters seed 7, predictive envelope NMACs: inf 28, 4 m 26, "
+        "3 m 27; saa track-eval: factor graph, CV and thesis figures the same at all three, hold-last drops 2 / 1 / 1",
     )
     confirm_m: int = Field(3, ge=1)
     confirm_n: int = Field(4, ge=1)
