@@ -221,8 +221,10 @@ class Guidance:
         leaves the vertical field of view, and a track that drops out must not make the intruder disappear
         mid-manoeuvre. A remembered track whose closest approach (along the mission velocity) is still ahead is
         kept up to ``pending_memory_s`` after its last estimate: lost before the pass, the intruder is most likely
-        still there. Tentative tracks count from ``tentative_min_hits`` detections, or at once inside
-        ``reflex_range_m`` (imminent-threat reflex: position only, the probe's covariance covers the velocity)."""
+        still there; with ``supersede_radius_m`` it is dropped once a fresh confirmed track lies where it
+        extrapolates to (the intruder re-acquired under a new id). Tentative tracks count from ``tentative_min_hits``
+        detections, or at once inside ``reflex_range_m`` (imminent-threat reflex: position only, the probe's
+        covariance covers the velocity)."""
         pc = self.cfg.predictive
 
         def close(tr: TrackEstimate, r_m: float) -> bool:
@@ -262,7 +264,8 @@ class Guidance:
         if pc.supersede_radius_m > 0.0:
             # Re-acquired under a new id: a confirmed track just updated where a lost one extrapolates to.
             fresh = [tr.position_m for tr in tracks if tr.confirmed and tr.t_last_detection_ns == tr.t_ns]
-            for i in [i for i in keep if i not in now_ids and fresh]:
+            lost = [i for i in keep if i not in now_ids] if fresh else []
+            for i in lost:
                 tr = keep[i][0]
                 at = tr.position_m + tr.velocity_mps * ((t_ns - tr.t_ns) * 1e-9)
                 if min(float(np.linalg.norm(f - at)) for f in fresh) <= pc.supersede_radius_m:
