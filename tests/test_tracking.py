@@ -202,7 +202,9 @@ def test_clutter_never_confirms_and_does_not_steal_the_target():
     assert confirmed_ids == {1}
 
 
-@pytest.mark.parametrize(("kind", "extra"), [("factor_graph", {}), ("hold_last", {"hold_q": 4.0}), ("cv_kf", {"cv_q": 10.0})])
+@pytest.mark.parametrize(
+    ("kind", "extra"), [("factor_graph", {}), ("hold_last", {"hold_q": 4.0}), ("cv_kf", {"cv_q": 10.0})]
+)
 @pytest.mark.parametrize("cap_m", [math.inf, 4.0])
 def test_a_coasting_track_does_not_take_clutter_metres_away(kind, extra, cap_m):
     """A young track coasts 0.7 s; its covariance is then metres wide, and a clutter detection 5 m from its
@@ -221,8 +223,9 @@ def test_a_coasting_track_does_not_take_clutter_metres_away(kind, extra, cap_m):
     est = tr.tracks[0].estimator
     z_pred, _ = est.predict_position(t_ns)
     clutter = det(1.5, z_pred + [0.0, 5.0, 0.0], sigma=0.15)
-    d2, _ = MahalanobisGNN(cfg.gate_prob).distances(t_ns, [est], [clutter])
-    assert d2[0, 0] < MahalanobisGNN(cfg.gate_prob).gate  # the chi-square gate alone would allow the pairing
+    chi2_only = MahalanobisGNN(cfg.gate_prob)
+    d2, _ = chi2_only.distances(t_ns, [est], [clutter])
+    assert d2[0, 0] < chi2_only.gate  # the chi-square gate alone would allow the pairing
     mine = {e.track_id: e for e in tr.step(t_ns, [clutter])}
     if math.isinf(cap_m):
         assert np.linalg.norm(mine[1].position_m - z_pred) > 4.5 and len(mine) == 1  # taken: the track jumped
