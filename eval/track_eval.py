@@ -445,7 +445,7 @@ def calibrate_fg_q(tracks: Sequence[TrackData], cfg: EvalConfig, progress=None) 
 
 
 def tracker_configs(cfg: EvalConfig, cv_q: float, fg_q: float | None = None) -> dict[str, TrackerConfig]:
-    """The four trackers of the comparison (the thesis filter ungated, as it ran in the thesis)."""
+    """The four trackers of the comparison (the thesis filter ungated and never merged, as it ran in the thesis)."""
     common = {"horizons_s": cfg.horizons_s}
     q = fg_q if fg_q is not None else (cfg.factor_graph_q or 1.0)
     return {
@@ -453,7 +453,8 @@ def tracker_configs(cfg: EvalConfig, cv_q: float, fg_q: float | None = None) -> 
             kind="factor_graph", q_jerk=q, lag_s=cfg.lag_s, nominal_dt_s=1.0 / cfg.rate_hz, **common
         ),
         "thesis_kf": TrackerConfig(
-            kind="thesis_kf", nominal_dt_s=1.0 / cfg.rate_hz, gate_prob=1.0, max_innovation_m=math.inf, **common
+            kind="thesis_kf", nominal_dt_s=1.0 / cfg.rate_hz, gate_prob=1.0, max_innovation_m=math.inf,
+            merge_prob=0.0, **common
         ),
         "cv_kf": TrackerConfig(kind="cv_kf", cv_q=cv_q, **common),
         "hold_last": TrackerConfig(kind="hold_last", **common),

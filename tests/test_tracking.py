@@ -96,8 +96,9 @@ def _window_dets(n=25, seed=4):
 def test_chain_matches_kalman_filter_and_rts_smoother_to_1e9():
     dets = _window_dets()
     q = 1.0
-    chain = ConstantJerkChain(dets[0], q=q, lag_s=100.0)  # window holds everything: smoothed == RTS
-    filt, Ps, smooth = _kf_rts(dets, q)
+    p0 = TrackerConfig().p0_sigmas
+    chain = ConstantJerkChain(dets[0], q=q, lag_s=100.0, p0_sigmas=p0)  # window holds everything: smoothed == RTS
+    filt, Ps, smooth = _kf_rts(dets, q, p0)
     for k in range(1, len(dets)):
         chain.update(dets[k])
         x, P = chain._state()
@@ -110,8 +111,8 @@ def test_chain_matches_kalman_filter_and_rts_smoother_to_1e9():
 
 def test_fixed_lag_keeps_only_the_window_and_stays_the_filter():
     dets = _window_dets(40)
-    chain = ConstantJerkChain(dets[0], q=1.0, lag_s=1.0)
-    filt, _, _ = _kf_rts(dets, 1.0)
+    chain = ConstantJerkChain(dets[0], q=1.0, lag_s=1.0)  # the default prior
+    filt, _, _ = _kf_rts(dets, 1.0, TrackerConfig().p0_sigmas)
     for d in dets[1:]:
         chain.update(d)
     t, _ = chain.smoothed_window()
@@ -203,7 +204,9 @@ def test_clutter_never_confirms_and_does_not_steal_the_target():
 
 
 @pytest.mark.parametrize(
-    ("kind", "extra"), [("factor_graph", {}), ("hold_last", {"hold_q": 4.0}), ("cv_kf", {"cv_q": 10.0})]
+    ("kind", "extra"),
+    # the chain with the loose prior it had when seed-7 encounter 360 failed (its covariance grows the fastest)
+    [("factor_graph", {"p0_sigmas": (2.0, 2.0, 5.0)}), ("hold_last", {"hold_q": 4.0}), ("cv_kf", {"cv_q": 10.0})],
 )
 @pytest.mark.parametrize("cap_m", [math.inf, 4.0])
 def test_a_coasting_track_does_not_take_clutter_metres_away(kind, extra, cap_m):
@@ -234,6 +237,63 @@ def test_a_coasting_track_does_not_take_clutter_metres_away(kind, extra, cap_m):
     assert np.allclose(mine[1].position_m, z_pred)
     back = {e.track_id: e for e in tr.step(int(1.6 * NS), [det(1.6, v * 1.6)])}
     assert back[1].status == "confirmed" and np.linalg.norm(back[1].position_m - v * 1.6) < 0.5
+
+
+@pytest.mark.parametrize("kind", ["factor_graph", "cv_kf"])
+@pytest.mark.parametrize("merge_prob", [0.0, 0.99])
+def test_a_coasting_copy_of_an_updated_track_is_deleted(kind, merge_prob):
+    """One target, two confirmed tracks on it (its cluster split in two for the first scans); then one detection per
+    scan: one track takes it, the other coasts on the same path. With the merger the coasting copy goes at once
+    (saa track-eval autel_track_2: two copies took turns at the target's detections for 3 s); without it, it stays
+    until its coast runs out."""
+    tr = build_tracker(TrackerConfig(kind=kind, merge_prob=merge_prob, confirm_m=3, confirm_n=4))
+    v = np.array([1.5, 0.5, 0.0])
+    live = []
+    for k in range(20):
+        t = 0.1 * (k + 1)
+        p = v * t
+        dets = [det(t, p + [0.15, 0, 0]), det(t, p - [0.15, 0, 0])] if k < 6 else [det(t, p)]
+        live.append({e.track_id: e.status for e in tr.step(int(round(t * NS)), dets)})
+    assert live[5] == {1: "confirmed", 2: "confirmed"}
+    if merge_prob > 0.0:
+        assert all(len(x) == 1 and "confirmed" in x.values() for x in live[6:])
+    else:
+        assert all(len(x) == 2 and sorted(x.values()) == ["coasting", "confirmed"] for x in live[6:])
+
+
+def test_two_targets_crossing_keep_their_tracks_when_one_is_missed_at_the_crossing():
+    """The merger compares velocities too: two intruders meeting head-on are not one, when one of them misses the
+    scans where they pass."""
+    tr = build_tracker(TrackerConfig(kind="factor_graph"))
+    for k in range(40):
+        t = 0.1 * (k + 1)
+        a, b = det(t, [-4.0 + 2.0 * t, 0.0, 1.0]), det(t, [4.0 - 2.0 * t, 0.3, 1.0])
+        ests = tr.step(int(round(t * NS)), [a] if 18 <= k < 22 else [a, b])  # b missed while they pass
+        assert {e.track_id for e in ests if e.status != "tentative"} == ({1, 2} if k >= 2 else set())
+    pos = {e.track_id: e.position_m for e in ests}
+    assert pos[1][0] == pytest.approx(4.0, abs=0.5) and pos[2][0] == pytest.approx(-4.0, abs=0.5)
+
+
+def test_a_young_track_has_a_steady_velocity():
+    """A straight head-on target (2.5 m/s, 0.15 m detection noise): over its scans 6-15 the factor-graph track's
+    lateral velocity errs by 0.52 m/s rms with the old loose prior on acceleration and jerk (2, 5), and about
+    0.3 with the default (0.5, 1); on seed-7 battery encounters that noise flipped the side of head-on escapes."""
+    rng = np.random.default_rng(1)
+
+    def lateral_rms(p0):
+        err = []
+        for _ in range(40):
+            tr = build_tracker(TrackerConfig(kind="factor_graph", p0_sigmas=p0, confirm_m=1, confirm_n=1))
+            for k in range(16):
+                t = 0.1 * (k + 1)
+                z = np.array([12.0 - 2.5 * t, 0.0, 1.0]) + rng.normal(0.0, 0.15, 3)
+                (e,) = tr.step(int(round(t * NS)), [det(t, z, sigma=0.15)])
+                if k >= 5:
+                    err.append(e.velocity_mps[1])
+        return float(np.sqrt(np.mean(np.square(err))))
+
+    loose, default = lateral_rms((2.0, 2.0, 5.0)), lateral_rms(TrackerConfig().p0_sigmas)
+    assert loose > 0.45 and default < 0.38
 
 
 def test_two_targets_keep_their_ids():

@@ -18,7 +18,7 @@ from saa_perception.tracking.estimators import PredictiveEstimator
 from saa_perception.tracking.factor_graph import ConstantJerkChain
 from saa_perception.tracking.filters import ConstantVelocityKF, HoldLastDetection, ThesisKF
 from saa_perception.tracking.hypothesiser import MahalanobisGNN
-from saa_perception.tracking.management import MofNInitiator, TrackDeleter
+from saa_perception.tracking.management import DuplicateMerger, MofNInitiator, TrackDeleter
 from saa_perception.tracking.prediction import ModelBankPredictor
 from saa_perception.tracking.tracker import Tracker
 
@@ -34,6 +34,13 @@ class TrackerConfig(BaseModel):
 
     kind: Literal["factor_graph", "thesis_kf", "cv_kf", "hold_last"] = "factor_graph"
     q_jerk: float = Field(1.0, gt=0, description="jerk-rate density of the chain, m^2/s^7")
+    p0_sigmas: tuple[float, float, float] = Field(
+        (2.0, 0.5, 1.0),
+        description="the chain's prior sigmas on a new track's [velocity m/s, acceleration m/s^2, jerk m/s^3] (its "
+        "position prior is the first detection's covariance). A loose acceleration prior leaves a young track's "
+        "velocity free to follow the detection noise for its first second: (2, 2, 5) gave head-on tracks lateral "
+        "velocities jumping by ~1 m/s from scan to scan",
+    )
     lag_s: float = Field(2.0, gt=0, description="fixed-lag smoother window, s")
     nominal_dt_s: float = Field(0.1, gt=0, description="scan period: state scaling and thesis-KF Q accumulation")
     aux_q: tuple[float, ...] = (0.3, 1.0, 3.0)
@@ -49,6 +56,11 @@ class TrackerConfig(BaseModel):
         "(inf: chi-square gate only). Battery, 1000 encounters seed 7, predictive envelope NMACs: inf 28, 4 m 26, "
         "3 m 27; saa track-eval: factor graph, CV and thesis figures the same at all three, hold-last drops 2 / 1 / 1",
     )
+    merge_prob: float = Field(
+        0.99, ge=0, lt=1,
+        description="duplicate tracks: a coasting track inside this 6-dof chi-square gate (position and velocity) "
+        "of a confirmed track updated on the same scan is deleted as a second copy of that target (0: never)",
+    )
     confirm_m: int = Field(3, ge=1)
     confirm_n: int = Field(4, ge=1)
     max_coast_s: float = Field(1.5, gt=0)
@@ -59,6 +71,8 @@ class TrackerConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check(self):
+        if len(self.p0_sigmas) != 3 or not all(s > 0 for s in self.p0_sigmas):
+            raise ValueError(f"p0_sigmas must be three positive sigmas [v, a, j], got {self.p0_sigmas}")
         if self.confirm_m > self.confirm_n:
             raise ValueError(f"confirm_m ({self.confirm_m}) must not exceed confirm_n ({self.confirm_n})")
         if (
@@ -76,7 +90,8 @@ def build_tracker(config: TrackerConfig | None = None) -> Tracker:
     if cfg.kind == "factor_graph":
 
         def factory(det):
-            core = ConstantJerkChain(det, q=cfg.q_jerk, lag_s=cfg.lag_s, dt0_s=cfg.nominal_dt_s)
+            core = ConstantJerkChain(det, q=cfg.q_jerk, lag_s=cfg.lag_s, dt0_s=cfg.nominal_dt_s,
+                                     p0_sigmas=cfg.p0_sigmas)
             bank = ModelBankPredictor(
                 horizons_s=cfg.horizons_s, aux_q=cfg.aux_q, forget=cfg.bank_forget, tol_s=0.5 * cfg.nominal_dt_s
             )
@@ -99,6 +114,7 @@ def build_tracker(config: TrackerConfig | None = None) -> Tracker:
         hypothesiser=MahalanobisGNN(cfg.gate_prob, cfg.max_innovation_m),
         initiator=MofNInitiator(cfg.confirm_m, cfg.confirm_n),
         deleter=TrackDeleter(cfg.max_coast_s, cfg.max_pos_sigma_m),
+        merger=DuplicateMerger(cfg.merge_prob) if cfg.merge_prob > 0.0 else None,
         horizons_s=cfg.horizons_s,
         path_step_s=cfg.path_step_s,
         path_max_s=cfg.path_max_s,

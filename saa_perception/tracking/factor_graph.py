@@ -61,7 +61,7 @@ class ConstantJerkChain:
         q: float = 1.0,
         lag_s: float = 2.0,
         dt0_s: float = 0.1,
-        p0_sigmas: tuple[float, float, float] = (2.0, 2.0, 5.0),
+        p0_sigmas: tuple[float, float, float] = (2.0, 0.5, 1.0),
         factorization: str = "QR",
     ) -> None:
         if q <= 0 or lag_s <= 0 or dt0_s <= 0:

@@ -7,6 +7,10 @@
   inside the (growing) gate re-acquires it and it is confirmed again.
 * Deletion: a coasting track is deleted when it has gone ``max_coast_s`` without a detection or its position sigma
   exceeds ``max_pos_sigma_m``.
+* Duplicates (:class:`DuplicateMerger`): a coasting track whose position and velocity agree, within a chi-square gate
+  on their summed covariance, with a confirmed track that took a detection on the same scan is a second copy of that
+  target (the target left one track's gate for a scan, a new track formed on it and now takes its detections): it is
+  deleted. Two targets that meet keep their tracks, because their velocities differ.
 """
 
 from __future__ import annotations
@@ -14,10 +18,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.stats import chi2
 
 from saa_perception.tracking.base import StateEstimator
 
-__all__ = ["MofNInitiator", "Track", "TrackDeleter"]
+__all__ = ["DuplicateMerger", "MofNInitiator", "Track", "TrackDeleter"]
 
 
 @dataclass
@@ -69,3 +74,39 @@ class TrackDeleter:
             return True
         _, P = track.estimator.predict_position(t_ns)
         return float(np.max(np.linalg.eigvalsh(P))) > self.max_var
+
+
+class DuplicateMerger:
+    """Finds coasting tracks that duplicate a freshly updated confirmed one (see the module docstring).
+
+    prob: probability of the 6-dof chi-square gate on the [position, velocity] difference of the two estimates,
+    with the sum of their covariances (the two estimates are treated as independent, which makes the gate wider
+    than the exact one: it errs towards calling a pair duplicates only when they agree in velocity too).
+    """
+
+    def __init__(self, prob: float = 0.99) -> None:
+        if not 0.0 < prob < 1.0:
+            raise ValueError(f"DuplicateMerger: prob must lie in (0, 1), got {prob}")
+        self.gate = float(chi2.ppf(prob, 6))
+
+    def duplicates(self, tracks: list[Track], updated_ids: set[int], t_ns: int) -> set[int]:
+        """Ids of the coasting tracks among ``tracks`` that duplicate a confirmed track updated on this scan."""
+        fresh = [tr for tr in tracks if tr.status == "confirmed" and tr.track_id in updated_ids]
+        stale = [tr for tr in tracks if tr.status == "coasting" and tr.track_id not in updated_ids]
+        if not fresh or not stale:
+            return set()
+
+        def state(tr: Track) -> tuple[np.ndarray, np.ndarray]:
+            p, v, _, P = tr.estimator.estimate(t_ns)
+            return np.concatenate([p, v]), P
+
+        fresh_states = [state(tr) for tr in fresh]
+        out = set()
+        for tr in stale:
+            x, P = state(tr)
+            for xf, Pf in fresh_states:
+                d = x - xf
+                if float(d @ np.linalg.solve(P + Pf, d)) <= self.gate:
+                    out.add(tr.track_id)
+                    break
+        return out

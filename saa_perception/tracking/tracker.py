@@ -7,7 +7,8 @@ Per scan ``step(t_ns, detections)``:
 2. gate and associate detections to live tracks (:class:`.hypothesiser.MahalanobisGNN`);
 3. update associated tracks (recording the NIS); the others miss the scan: a confirmed one is then *coasting*;
 4. confirm or drop tentative tracks (:class:`.management.MofNInitiator`), delete stale ones
-   (:class:`.management.TrackDeleter`);
+   (:class:`.management.TrackDeleter`) and coasting duplicates of updated ones (:class:`.management.DuplicateMerger`,
+   when given);
 5. start tentative tracks from unclaimed detections;
 6. return one :class:`saa_perception.types.TrackEstimate` per live track, with predictions at the horizons and
    along the sampled path.
@@ -21,7 +22,7 @@ import numpy as np
 
 from saa_perception.tracking.base import StateEstimator, TrackingError, check_detection
 from saa_perception.tracking.hypothesiser import MahalanobisGNN
-from saa_perception.tracking.management import MofNInitiator, Track, TrackDeleter
+from saa_perception.tracking.management import DuplicateMerger, MofNInitiator, Track, TrackDeleter
 from saa_perception.types import Detection, PredictedState, TrackEstimate
 
 __all__ = ["Tracker"]
@@ -40,6 +41,7 @@ class Tracker:
         hypothesiser: MahalanobisGNN | None = None,
         initiator: MofNInitiator | None = None,
         deleter: TrackDeleter | None = None,
+        merger: DuplicateMerger | None = None,
         horizons_s: Sequence[float] = (0.5, 1.0, 2.0, 3.0),
         path_step_s: float = 0.5,
         path_max_s: float = 3.0,
@@ -48,6 +50,7 @@ class Tracker:
         self.hypothesiser = hypothesiser or MahalanobisGNN()
         self.initiator = initiator or MofNInitiator()
         self.deleter = deleter or TrackDeleter()
+        self.merger = merger
         path = np.arange(1, int(round(path_max_s / path_step_s)) + 1) * path_step_s if path_step_s > 0 else []
         self.dts_s = np.unique(np.round(np.concatenate([np.asarray(horizons_s, float), path]), 9))
         self.tracks: list[Track] = []
@@ -101,6 +104,10 @@ class Tracker:
                     tr.status = "coasting"
             alive = self.initiator.review(tr, t_ns) and not self.deleter.should_delete(tr, t_ns)
             (keep if alive else self.deleted).append(tr)
+        if self.merger is not None:
+            dup = self.merger.duplicates(keep, {self.tracks[i].track_id for i in hit_tracks}, t_ns)
+            self.deleted.extend(tr for tr in keep if tr.track_id in dup)
+            keep = [tr for tr in keep if tr.track_id not in dup]
         for j, det in enumerate(detections):
             if j not in claimed:
                 keep.append(Track(self._next_id, self.factory(det), det.t_ns, det.t_ns))
