@@ -59,7 +59,10 @@ class TrackerConfig(BaseModel):
     merge_prob: float = Field(
         0.99, ge=0, lt=1,
         description="duplicate tracks: a coasting track inside this 6-dof chi-square gate (position and velocity) "
-        "of a confirmed track updated on the same scan is deleted as a second copy of that target (0: never)",
+        "of a confirmed track updated on the same scan is deleted as a second copy of that target (0: never). "
+        "saa track-eval with the tighter p0_sigmas: factor-graph drops 5 without, 2 with (autel_track_2's two "
+        "copies took turns at its detections for 3 s); in the battery (1000 encounters, seed 7) it acts on 3 encounters, "
+        "none of them near well clear, and no aggregate figure moves",
     )
     confirm_m: int = Field(3, ge=1)
     confirm_n: int = Field(4, ge=1)

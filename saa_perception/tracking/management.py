@@ -80,8 +80,9 @@ class DuplicateMerger:
     """Finds coasting tracks that duplicate a freshly updated confirmed one (see the module docstring).
 
     prob: probability of the 6-dof chi-square gate on the [position, velocity] difference of the two estimates,
-    with the sum of their covariances (the two estimates are treated as independent, which makes the gate wider
-    than the exact one: it errs towards calling a pair duplicates only when they agree in velocity too).
+    with the sum of their covariances. Two copies of one target share detections, so treating them as independent
+    overstates the covariance of their difference and the gate is looser than an exact one would be; what keeps two
+    real intruders that meet apart is the velocity half of the test (a position-only gate deletes one of them).
     """
 
     def __init__(self, prob: float = 0.99) -> None:
