@@ -276,8 +276,8 @@ def test_two_targets_crossing_keep_their_tracks_when_one_is_missed_at_the_crossi
 
 def test_a_young_track_has_a_steady_velocity():
     """A straight head-on target (2.5 m/s, 0.15 m detection noise): over its scans 6-15 the factor-graph track's
-    lateral velocity errs by 0.52 m/s rms with the old loose prior on acceleration and jerk (2, 5), and about
-    0.3 with the default (0.5, 1); on seed-7 battery encounters that noise flipped the side of head-on escapes."""
+    lateral velocity errs by 0.56 m/s rms with the old loose prior on acceleration and jerk (2, 5), and 0.28 with
+    the default (0.5, 1); on seed-7 battery encounters that noise flipped the side of head-on escapes."""
     rng = np.random.default_rng(1)
 
     def lateral_rms(p0):
