@@ -15,7 +15,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from saa_perception.tracking.estimators import PredictiveEstimator
-from saa_perception.tracking.factor_graph import ConstantJerkChain
+from saa_perception.tracking.factor_graph import DEFAULT_P0_SIGMAS, ConstantJerkChain
 from saa_perception.tracking.filters import ConstantVelocityKF, HoldLastDetection, ThesisKF
 from saa_perception.tracking.hypothesiser import MahalanobisGNN
 from saa_perception.tracking.management import DuplicateMerger, MofNInitiator, TrackDeleter
@@ -35,7 +35,7 @@ class TrackerConfig(BaseModel):
     kind: Literal["factor_graph", "thesis_kf", "cv_kf", "hold_last"] = "factor_graph"
     q_jerk: float = Field(1.0, gt=0, description="jerk-rate density of the chain, m^2/s^7")
     p0_sigmas: tuple[float, float, float] = Field(
-        (2.0, 0.5, 1.0),
+        DEFAULT_P0_SIGMAS,
         description="the chain's prior sigmas on a new track's [velocity m/s, acceleration m/s^2, jerk m/s^3] (its "
         "position prior is the first detection's covariance). A loose acceleration prior leaves a young track's "
         "velocity free to follow the detection noise for its first second: (2, 2, 5) gave head-on tracks lateral "
@@ -74,7 +74,7 @@ class TrackerConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check(self):
-        if len(self.p0_sigmas) != 3 or not all(s > 0 for s in self.p0_sigmas):
+        if not all(s > 0 for s in self.p0_sigmas):
             raise ValueError(f"p0_sigmas must be three positive sigmas [v, a, j], got {self.p0_sigmas}")
         if self.confirm_m > self.confirm_n:
             raise ValueError(f"confirm_m ({self.confirm_m}) must not exceed confirm_n ({self.confirm_n})")

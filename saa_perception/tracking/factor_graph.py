@@ -32,7 +32,9 @@ from saa_perception.tracking.base import TrackingError
 from saa_perception.tracking.models import StackedModel, cj_F, cj_Q, scale_matrix
 from saa_perception.types import Detection
 
-__all__ = ["ConstantJerkChain"]
+__all__ = ["DEFAULT_P0_SIGMAS", "ConstantJerkChain"]
+
+DEFAULT_P0_SIGMAS = (2.0, 0.5, 1.0)  # prior sigmas of a new chain's [v m/s, a m/s^2, j m/s^3] (TrackerConfig.p0_sigmas)
 
 _NS = 1e-9
 _I3 = np.eye(3)
@@ -61,7 +63,7 @@ class ConstantJerkChain:
         q: float = 1.0,
         lag_s: float = 2.0,
         dt0_s: float = 0.1,
-        p0_sigmas: tuple[float, float, float] = (2.0, 0.5, 1.0),
+        p0_sigmas: tuple[float, float, float] = DEFAULT_P0_SIGMAS,
         factorization: str = "QR",
     ) -> None:
         if q <= 0 or lag_s <= 0 or dt0_s <= 0:

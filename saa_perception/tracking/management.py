@@ -93,7 +93,7 @@ class DuplicateMerger:
     def duplicates(self, tracks: list[Track], updated_ids: set[int], t_ns: int) -> set[int]:
         """Ids of the coasting tracks among ``tracks`` that duplicate a confirmed track updated on this scan."""
         fresh = [tr for tr in tracks if tr.status == "confirmed" and tr.track_id in updated_ids]
-        stale = [tr for tr in tracks if tr.status == "coasting" and tr.track_id not in updated_ids]
+        stale = [tr for tr in tracks if tr.status == "coasting"]  # coasting: it missed this scan
         if not fresh or not stale:
             return set()
 
