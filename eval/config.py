@@ -27,7 +27,7 @@ from saa_guidance.config import GuidanceConfig
 from saa_guidance.supervisor import SupervisorConfig
 from saa_nav.config import NavConfig
 from saa_perception.config import PerceptionConfig
-from saa_perception.tracking.config import TrackerConfig
+from saa_perception.tracking.config import VLP16_CONFIRM_M_OF_N, TrackerConfig
 
 __all__ = [
     "LIVE_KEYS", "LiveConfig", "PipelineConfig", "RecordConfig", "SaaConfig", "config_from_mapping", "load_config",
@@ -102,7 +102,8 @@ class SaaConfig(BaseModel):
     rig: RigConfig = RigConfig()
     nav: NavConfig = NavConfig()
     perception: PerceptionConfig = PerceptionConfig()
-    tracker: TrackerConfig = TrackerConfig()
+    # The live app's tracker confirms as the encounter battery that proved the avoidance does (2 of 15 scans).
+    tracker: TrackerConfig = TrackerConfig(confirm_m=VLP16_CONFIRM_M_OF_N[0], confirm_n=VLP16_CONFIRM_M_OF_N[1])
     guidance: GuidanceConfig = GuidanceConfig()
     live: LiveConfig = LiveConfig()
 

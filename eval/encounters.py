@@ -42,6 +42,7 @@ from hw.errors import ConfigError, ReaderError
 from saa_guidance.config import GuidanceConfig
 from saa_guidance.guidance import Guidance, NavState
 from saa_guidance.spline import CubicSplineTrajectory
+from saa_perception.tracking.config import VLP16_CONFIRM_M_OF_N
 from saa_perception.types import Detection, PredictedState, TrackEstimate
 
 __all__ = [
@@ -122,11 +123,14 @@ class EncounterConfig(_Strict):
         "factor_graph", description="the tracking issue's tracker kinds, or the fallback CV filter in this module"
     )
     tracker_confirm_m_of_n: tuple[int, int] = Field(
-        (2, 5),
-        description="the project tracker's M-of-N track confirmation (TrackerConfig.confirm_m / confirm_n). 2 of 5, "
-        "not the tracker's 3 of 4 default: at 6-9 m a small drone falls between the VLP-16's 2 deg beams on about "
-        "every other scan, and 3 of 4 deleted most young tracks there, so the intruder was first tracked (with a "
-        "velocity) only at 4-5 m although detectable from 8 m",
+        VLP16_CONFIRM_M_OF_N,
+        description="the project tracker's M-of-N track confirmation (TrackerConfig.confirm_m / confirm_n): 2 of 15 "
+        "scans, a window as long as the tracker's 1.5 s coasting time, not the tracker's 3 of 4 default. At 6-11 m a "
+        "small drone falls between the VLP-16's 2 deg beams on most scans: 3 of 4 deleted most young tracks there, "
+        "and 2 of 5 still deleted a lone detection before the next one came (seed-7 encounter 576: detections at "
+        "12.8 and 9.4 m, first tracked at 5.6 m). 1000 encounters, seed 7, predictive, against 2 of 5: envelope "
+        "NMACs 25 -> 15 (10 fixed, none new), LoWC 452 -> 411, return p95 11.4 -> 11.3 s, dev p95 7.65 -> 7.60 m; "
+        "2 of 10: 18 / 421; 2 of 25: 15 (1 new) / 400, dev p95 7.71 m",
     )
 
 

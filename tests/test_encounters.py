@@ -144,10 +144,12 @@ def _in_trail(v_own: float, v_int: float, t_cpa: float = 20.0, after: float = 25
 
 
 def test_a_slow_in_trail_intruder_is_passed_well_clear_instead_of_trailed():
-    # 0.8 m/s closing from behind. Without the pass boost the cheapest conflict-free velocity is the intruder's own
+    # 0.7 m/s closing from behind. Without the pass boost the cheapest conflict-free velocity is the intruder's own
     # speed: the ownship trails it on the path for the rest of the flight. With it (the default) the search's
     # reference along-path speed is the mission's + 1.5 m/s, and the ownship steps aside, passes and returns.
-    spec = _in_trail(1.5, 0.7)
+    # (At 0.8 m/s closing, as until session 13, the boost-less ownship under the battery's 2-of-15 track
+    # confirmation crept past alongside instead, 3.3 m ahead at the end and still off the path.)
+    spec = _in_trail(1.5, 0.8)
     out = {}
     for boost in (0.0, None):
         g = GuidanceConfig.from_mapping({"predictive": {"pass_speed_boost_mps": boost}} if boost is not None else {})
@@ -236,6 +238,33 @@ def test_fallback_tracker_confirms_a_straight_track_with_its_velocity():
     np.testing.assert_allclose(out[0].velocity_mps, [-1.5, 0, 0], atol=0.3)
     with pytest.raises(ConfigError, match="time must increase"):
         trk.update(0, [])
+
+
+def test_the_battery_tracker_confirms_an_intruder_seen_only_on_scattered_scans():
+    """At 8-11 m a small drone falls between the VLP-16's 2 deg beams on most scans (seed-7 encounter 576: one
+    detection at 12.8 m, one at 9.4 m, none between). A second detection 0.6 s after the first must confirm the
+    track, with the velocity the two give: the battery's 2 of 15 scans (1.5 s, the tracker's coasting time) does;
+    2 of 5 deleted the first tentative track before the second detection came, and the intruder was first tracked
+    at 5.6 m."""
+    from eval.encounters import _make_tracker
+
+    def first_confirmed(m_of_n):
+        trk, _ = _make_tracker(EncounterConfig(tracker_confirm_m_of_n=m_of_n))
+        rng = np.random.default_rng(4)
+        for k in range(19):
+            t_ns = k * 100_000_000
+            p = np.array([12.0 - 3.0 * 0.1 * k, 0.0, 10.0])
+            dets = [Detection(t_ns, p + rng.normal(0, 0.05, 3), np.eye(3) * 0.05**2)] if k % 6 == 0 else []
+            confirmed = [tr for tr in trk.update(t_ns, dets) if tr.confirmed]
+            if confirmed:
+                return k, confirmed[0]
+        return None, None
+
+    assert EncounterConfig().tracker_confirm_m_of_n == (2, 15)
+    k, tr = first_confirmed((2, 15))
+    assert k == 6
+    assert abs(tr.velocity_mps[0] + 3.0) < 0.6 and abs(tr.velocity_mps[1]) < 0.6
+    assert first_confirmed((2, 5)) == (None, None)
 
 
 def test_uav_track_csv_round_trip_and_bad_header(tmp_path):

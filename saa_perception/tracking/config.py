@@ -22,9 +22,17 @@ from saa_perception.tracking.management import DuplicateMerger, MofNInitiator, T
 from saa_perception.tracking.prediction import ModelBankPredictor
 from saa_perception.tracking.tracker import Tracker
 
-__all__ = ["TRACKER_KINDS", "TrackerConfig", "build_tracker"]
+__all__ = ["TRACKER_KINDS", "VLP16_CONFIRM_M_OF_N", "TrackerConfig", "build_tracker"]
 
 TRACKER_KINDS = ("factor_graph", "thesis_kf", "cv_kf", "hold_last")
+
+
+# M-of-N confirmation for a VLP-16 looking at small drones: 2 detections within 15 scans (1.5 s, the coasting time
+# max_coast_s). At 6-11 m such a target falls between the 2 deg beams on most scans, and a shorter window deletes a
+# lone detection before the next one comes (the encounter battery's figures: eval.encounters.EncounterConfig).
+# TrackerConfig keeps 3 of 4, the setting of the tracking comparison on the dense recorded tracks; the live app and
+# the battery use this one.
+VLP16_CONFIRM_M_OF_N: tuple[int, int] = (2, 15)
 
 
 class TrackerConfig(BaseModel):
@@ -64,8 +72,10 @@ class TrackerConfig(BaseModel):
         "copies took turns at its detections for 3 s); in the battery (1000 encounters, seed 7) it acts on 3 encounters, "
         "none of them near well clear, and no aggregate figure moves",
     )
-    confirm_m: int = Field(3, ge=1)
-    confirm_n: int = Field(4, ge=1)
+    confirm_m: int = Field(3, ge=1, description="M of M-of-N: detections that confirm a young track")
+    confirm_n: int = Field(
+        4, ge=1, description="N of M-of-N: within its first this many scans (the live app: VLP16_CONFIRM_M_OF_N)"
+    )
     max_coast_s: float = Field(1.5, gt=0)
     max_pos_sigma_m: float = Field(3.0, gt=0)
     horizons_s: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0)
