@@ -293,8 +293,8 @@ class PredictiveConfig(_Strict):
     )
     tentative_min_hits: int = Field(
         2, ge=1, le=10,
-        description="a tentative track is avoided once it has this many detections (1: at once; 2 rejects most "
-        "single-scan clutter at the price of one scan)",
+        description="a tentative track is avoided once it has this many detections, by both avoiding policies (1: "
+        "at once; 2 rejects most single-scan clutter at the price of one scan)",
     )
     track_memory_s: float = Field(
         1.5, ge=0, le=5.0,

@@ -171,6 +171,8 @@ class Guidance:
                 self._start_return(p, self.shaper.v)
 
         active = [tr for tr in (tracks or ()) if tr.confirmed or cfg.predictive.use_tentative_tracks]
+        if cfg.policy != "none":
+            active = self._counted(active, p)
         self._escape = False
         if cfg.policy == "predictive":
             active = self._remember(t_ns, active, p)
@@ -214,6 +216,23 @@ class Guidance:
         return GuidanceOutput(t_ns, v_cmd, yaw_rate, reason, float(self.tau_s))
 
     # ------------------------------------------------------------------------------------------------- parts
+    def _counted(self, tracks: list[TrackEstimate], p: np.ndarray) -> list[TrackEstimate]:
+        """The tracks both avoiding policies act on: confirmed ones, and tentative ones from ``tentative_min_hits``
+        detections, or at once inside ``reflex_range_m`` of the ownship at ``p`` (m; imminent-threat reflex:
+        position only, the probe's covariance covers the velocity). A lone detection is mostly clutter, and under
+        the battery's 2-of-15 confirmation its tentative track lives 1.5 s."""
+        pc = self.cfg.predictive
+        if pc.tentative_min_hits <= 1:
+            return tracks
+        for tr in tracks:  # detections per track = distinct detection times seen in the tracker outputs
+            last, n = self._hits.get(tr.track_id, (None, 0))
+            if tr.t_last_detection_ns != last:
+                self._hits[tr.track_id] = (tr.t_last_detection_ns, n + 1)
+        live = {tr.track_id for tr in tracks}
+        self._hits = {i: h for i, h in self._hits.items() if i in live}
+        return [tr for tr in tracks if tr.confirmed or self._hits[tr.track_id][1] >= pc.tentative_min_hits
+                or float(np.linalg.norm(tr.position_m - p)) < pc.reflex_range_m]
+
     def _remember(self, t_ns: int, tracks: list[TrackEstimate], p: np.ndarray) -> list[TrackEstimate]:
         """The tracks plus confirmed ones that vanished less than ``track_memory_s`` ago (``close_memory_s`` when last
         seen inside ``close_memory_range_m`` of the ownship at ``p``, m), extrapolated from their last estimate by the
@@ -222,23 +241,12 @@ class Guidance:
         mid-manoeuvre. A remembered track whose closest approach (along the mission velocity) is still ahead is
         kept up to ``pending_memory_s`` after its last estimate: lost before the pass, the intruder is most likely
         still there; with ``supersede_radius_m`` it is dropped once a fresh confirmed track lies where it
-        extrapolates to (the intruder re-acquired under a new id). Tentative tracks count from ``tentative_min_hits``
-        detections, or at once inside ``reflex_range_m`` (imminent-threat reflex: position only, the probe's
-        covariance covers the velocity)."""
+        extrapolates to (the intruder re-acquired under a new id). ``tracks`` come from :meth:`_counted`."""
         pc = self.cfg.predictive
 
         def close(tr: TrackEstimate, r_m: float) -> bool:
             return float(np.linalg.norm(tr.position_m - p)) < r_m
 
-        if pc.tentative_min_hits > 1:
-            for tr in tracks:  # detections per track = distinct detection times seen in the tracker outputs
-                last, n = self._hits.get(tr.track_id, (None, 0))
-                if tr.t_last_detection_ns != last:
-                    self._hits[tr.track_id] = (tr.t_last_detection_ns, n + 1)
-            live = {tr.track_id for tr in tracks}
-            self._hits = {i: h for i, h in self._hits.items() if i in live}
-            tracks = [tr for tr in tracks if tr.confirmed or self._hits[tr.track_id][1] >= pc.tentative_min_hits
-                      or close(tr, pc.reflex_range_m)]
         if pc.velocity_window_s > 0.0:
             tracks = self._fit_velocities(tracks)
         mem_s = pc.track_memory_s

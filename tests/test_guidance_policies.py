@@ -157,6 +157,22 @@ def test_a_single_scan_tentative_track_is_ignored_until_its_second_detection():
     assert g1.step(0, NavState(0, p, v), [first], 0).reason == Reason.AVOIDING
 
 
+def test_the_potential_field_too_ignores_a_lone_detection_until_its_second():
+    # Both avoiding policies act on the same tracks: under the battery's 2-of-15 confirmation a lone clutter
+    # detection's tentative track lives 1.5 s, and the field pushed away from every one of them (seed 7: 131 of
+    # 1000 flights ended off the path, 13 under 2 of 5).
+    mission = CubicSplineTrajectory.from_waypoints(np.array([[0, 0, 10], [60, 0, 10.0]]), 2.0, max_accel_mps2=2.0,
+                                                   start_velocity_mps=np.array([2.0, 0, 0]))
+    g = Guidance(mission, GuidanceConfig.from_mapping({"policy": "potential_field"}))
+    p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
+    lone = _track([3.0, 0.5, 10.0], [0, 0, 0], 0, status="tentative")
+    out = g.step(0, NavState(0, p, v), [lone], 0)
+    assert out.reason == Reason.FOLLOWING and abs(out.velocity_enu_mps[1]) < 1e-9
+    again = _track([3.0, 0.5, 10.0], [0, 0, 0], S // 10, status="tentative")  # the same track detected again
+    out = g.step(S // 10, NavState(S // 10, p + 0.1 * v, v), [again], S // 10)
+    assert out.reason == Reason.AVOIDING and out.velocity_enu_mps[1] < 0.0  # pushed away (to -y)
+
+
 def test_the_reflex_escapes_a_close_unconfirmed_detection_at_once_but_not_a_far_one():
     # Imminent threat: a single detection 5 m ahead (tentative, velocity unknown) is avoided on the scan that sees
     # it; the same single detection at 9 m (outside reflex_range_m) waits for its second detection.
