@@ -15,7 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from hw.camera_live import CameraLiveConfig
 from hw.errors import ConfigError
@@ -106,6 +106,14 @@ class SaaConfig(BaseModel):
     tracker: TrackerConfig = TrackerConfig(confirm_m=VLP16_CONFIRM_M_OF_N[0], confirm_n=VLP16_CONFIRM_M_OF_N[1])
     guidance: GuidanceConfig = GuidanceConfig()
     live: LiveConfig = LiveConfig()
+
+    @field_validator("tracker", mode="before")
+    @classmethod
+    def _vlp16_confirmation(cls, v):
+        # A tracker section that leaves the confirmation out keeps the live default, not TrackerConfig's 3 of 4.
+        if isinstance(v, dict):
+            v = {"confirm_m": VLP16_CONFIRM_M_OF_N[0], "confirm_n": VLP16_CONFIRM_M_OF_N[1], **v}
+        return v
 
     @model_validator(mode="before")
     @classmethod

@@ -24,6 +24,20 @@ from hw.vn_serial import VnSerialConfig
 SAA = str(Path(sys.executable).with_name("saa"))
 
 
+def test_the_live_tracker_confirms_tracks_as_the_encounter_battery_does(tmp_path):
+    from eval.encounters import EncounterConfig
+
+    battery = EncounterConfig().tracker_confirm_m_of_n
+    assert (SaaConfig().tracker.confirm_m, SaaConfig().tracker.confirm_n) == battery == (2, 15)
+    # a tracker section that leaves the confirmation out keeps it (not TrackerConfig's 3 of 4); one that sets it wins
+    (tmp_path / "t.yaml").write_text("tracker:\n  kind: cv_kf\n")
+    c = load_config(tmp_path / "t.yaml").tracker
+    assert c.kind == "cv_kf" and (c.confirm_m, c.confirm_n) == battery
+    (tmp_path / "t4.yaml").write_text("tracker:\n  confirm_m: 3\n  confirm_n: 4\n")
+    c = load_config(tmp_path / "t4.yaml").tracker
+    assert (c.confirm_m, c.confirm_n) == (3, 4)
+
+
 def test_live_config_is_a_section_of_the_root_config(tmp_path):
     cfg = SaaConfig()
     (tmp_path / "ok.yaml").write_text(cfg.to_yaml())
