@@ -102,15 +102,16 @@ class SaaConfig(BaseModel):
     rig: RigConfig = RigConfig()
     nav: NavConfig = NavConfig()
     perception: PerceptionConfig = PerceptionConfig()
-    # The live app's tracker confirms as the encounter battery that proved the avoidance does (2 of 15 scans).
-    tracker: TrackerConfig = TrackerConfig(confirm_m=VLP16_CONFIRM_M_OF_N[0], confirm_n=VLP16_CONFIRM_M_OF_N[1])
+    # The live app's tracker confirms as the encounter battery that proved the avoidance does (2 of 15 scans; the
+    # validator below fills it into the default and into any tracker section that leaves it out).
+    tracker: TrackerConfig = Field(default_factory=dict, validate_default=True)
     guidance: GuidanceConfig = GuidanceConfig()
     live: LiveConfig = LiveConfig()
 
     @field_validator("tracker", mode="before")
     @classmethod
     def _vlp16_confirmation(cls, v):
-        # A tracker section that leaves the confirmation out keeps the live default, not TrackerConfig's 3 of 4.
+        # The default, or a tracker section that leaves the confirmation out: VLP16_CONFIRM_M_OF_N, not 3 of 4.
         if isinstance(v, dict):
             v = {"confirm_m": VLP16_CONFIRM_M_OF_N[0], "confirm_n": VLP16_CONFIRM_M_OF_N[1], **v}
         return v
