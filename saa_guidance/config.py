@@ -322,6 +322,15 @@ class PredictiveConfig(_Strict):
         "NMACs 30 -> 29 (none new), LoWC 478 -> 469, dev p95 7.85 -> 7.89 m, return p95 13.0 -> 13.1 s; 10 s: 30 "
         "(1 new), 465, 7.90 m, 13.4 s",
     )
+    pending_memory_min_hits: int = Field(
+        3, ge=1, le=20,
+        description="pending_memory_s only for a track with at least this many detections (1: every confirmed "
+        "track). Under the 2-of-15 confirmation two clutter points confirm a track, and kept pending it holds the "
+        "ownship off the path. 3 against 1: seed 11, 400 encounters: return p95 12.2 -> 12.0 s, not back on the "
+        "path 13 -> 11, envelope NMACs 11 (none new), LoWC 172 both; seed 7, 1000: 15 NMACs (none new), LoWC 411 -> "
+        "412, dev p95 7.60 -> 7.57 m, return p95 11.3 s both. Dropping such a pair from track_memory_s as well "
+        "(seed 11): return p95 11.9 s but LoWC 177, so it stays remembered for that 1.5 s",
+    )
     supersede_radius_m: float = Field(
         0.0, ge=0,
         description="a remembered track is forgotten once a confirmed track, updated by a detection at its own time, "

@@ -127,7 +127,7 @@ class Guidance:
         self.last_probe: tuple | None = None  # what the predictive policy last avoided (memory, velocity fits)
         self._hits: dict[int, tuple[int, int]] = {}  # track id -> (last detection time, detections seen)
         # last estimate of each confirmed track seen and how long it is remembered, s (predictive track memory)
-        self._memory: dict[int, tuple[TrackEstimate, float]] = {}
+        self._memory: dict[int, tuple[TrackEstimate, float, int]] = {}  # id -> (last estimate, memory s, detections)
         # track id -> [(detection time ns, position estimate at it)] over PredictiveConfig.velocity_window_s
         self._pos_hist: dict[int, list[tuple[int, np.ndarray]]] = {}
         self._escape = False  # this step's command bypasses the guidance-side shaping (emergency escape)
@@ -222,14 +222,14 @@ class Guidance:
         position only, the probe's covariance covers the velocity). A lone detection is mostly clutter, and under
         the battery's 2-of-15 confirmation its tentative track lives 1.5 s."""
         pc = self.cfg.predictive
-        if pc.tentative_min_hits <= 1:
-            return tracks
         for tr in tracks:  # detections per track = distinct detection times seen in the tracker outputs
             last, n = self._hits.get(tr.track_id, (None, 0))
             if tr.t_last_detection_ns != last:
                 self._hits[tr.track_id] = (tr.t_last_detection_ns, n + 1)
         live = {tr.track_id for tr in tracks}
         self._hits = {i: h for i, h in self._hits.items() if i in live}
+        if pc.tentative_min_hits <= 1:
+            return tracks
         return [tr for tr in tracks if tr.confirmed or self._hits[tr.track_id][1] >= pc.tentative_min_hits
                 or float(np.linalg.norm(tr.position_m - p)) < pc.reflex_range_m]
 
@@ -255,20 +255,23 @@ class Guidance:
         for tr in tracks:
             if tr.confirmed:  # a tentative track that vanishes is mostly clutter: remembering it only adds swerves
                 self._memory[tr.track_id] = (tr, max(mem_s, pc.close_memory_s) if close(tr, pc.close_memory_range_m)
-                                             else mem_s)
+                                             else mem_s, self._hits.get(tr.track_id, (None, 0))[1])
         now_ids = {tr.track_id for tr in tracks}
         keep = {}
         pend_s = pc.pending_memory_s
         v_path = self.mission.sample(self.tau_s)[1] if (pend_s > 0.0 and self._memory) else None
-        for i, (tr, m) in self._memory.items():
+        for i, (tr, m, hits) in self._memory.items():
             age = (t_ns - tr.t_ns) * 1e-9
             # Lost before it was passed: an intruder that drops out between two beams while the ownship is still
             # closing on it is most likely still there (seed-7 LIDAR encounter 23: the track of an intruder 8 m
             # ahead was deleted, the ownship returned to the path into it, NMAC at 0.38 m). Keep it while its
             # closest approach along the mission velocity is still ahead (however far), up to pending_memory_s.
-            if age <= m or (i not in now_ids and age <= pend_s and self._cpa_pending(
-                    t_ns, p, v_path, [tr], 2.0 * self.cfg.volumes.well_clear_h_m, horizon_s=np.inf)):
-                keep[i] = (tr, m)
+            # Only for a track with more than the pair of detections that confirms it under 2 of 15: a pair of
+            # clutter points confirms too, and kept pending it held the ownship off the path for 5 s more.
+            if age <= m or (i not in now_ids and age <= pend_s and hits >= pc.pending_memory_min_hits
+                            and self._cpa_pending(t_ns, p, v_path, [tr], 2.0 * self.cfg.volumes.well_clear_h_m,
+                                                  horizon_s=np.inf)):
+                keep[i] = (tr, m, hits)
         if pc.supersede_radius_m > 0.0:
             # Re-acquired under a new id: a confirmed track just updated where a lost one extrapolates to.
             fresh = [tr.position_m for tr in tracks if tr.confirmed and tr.t_last_detection_ns == tr.t_ns]
@@ -279,7 +282,7 @@ class Guidance:
                 if min(float(np.linalg.norm(f - at)) for f in fresh) <= pc.supersede_radius_m:
                     del keep[i]
         self._memory = keep
-        return tracks + [tr for i, (tr, _) in self._memory.items() if i not in now_ids]
+        return tracks + [tr for i, (tr, _, _) in self._memory.items() if i not in now_ids]
 
     def _fit_velocities(self, tracks: list[TrackEstimate]) -> list[TrackEstimate]:
         """Each track, with its velocity replaced by a constant-velocity least-squares fit to its own position

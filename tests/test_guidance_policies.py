@@ -242,6 +242,35 @@ def test_a_track_lost_before_the_pass_is_kept_until_its_closest_approach():
     assert sep0 < 2.0, sep0  # ... and then run into: an NMAC
 
 
+def test_a_track_confirmed_by_only_its_detection_pair_is_not_kept_pending_after_it_is_lost():
+    """The in-trail intruder above, but the tracker's confirmed output between k = 0 and 10 rests on two detections
+    (a 2-of-15 confirmation, as a pair of clutter points confirms) or on three. Lost for good after k = 10, the pair is
+    forgotten after the plain track memory (1.5 s); the track with a third detection is kept pending until its
+    closest approach, as above. ``pending_memory_min_hits`` 1 keeps the pair pending too."""
+    from dataclasses import replace
+
+    def remembered_after_loss(detected_at, pred):
+        g = _straight_guidance(pred)
+        p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
+        q, u = np.array([12.0, 0.3, 10.0]), np.array([1.0, 0.0, 0.0])
+        last, kept = None, []
+        for k in range(60):
+            t = k * S // 10
+            last = t if k in detected_at else last
+            tr = [replace(_track(q + u * k * 0.1, u, t), t_last_detection_ns=last)] if k <= 10 else []
+            out = g.step(t, NavState(t, p, v), tr, t)
+            v = out.velocity_enu_mps
+            p = p + v * 0.1
+            kept.append(bool(g.last_tracks))
+        return kept
+
+    pair = remembered_after_loss((0, 5), {})
+    assert all(pair[11:25]) and not any(pair[27:]), pair  # the 1.5 s memory, then gone
+    three = remembered_after_loss((0, 5, 10), {})
+    assert all(three[11:60]), three  # pending: its closest approach (~10 s away) is still ahead
+    assert all(remembered_after_loss((0, 5), {"pending_memory_min_hits": 1})[11:60])
+
+
 def test_a_lost_track_is_forgotten_once_the_tracker_has_the_intruder_again_under_a_new_id():
     """A hovering intruder 10 m ahead: its first track (id 1, young, with the sideways velocity a young track's
     estimate jumps to) is deleted by the tracker after 0.4 s, and a new track (id 2) confirms on it 0.3 s later.
