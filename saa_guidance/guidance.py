@@ -220,7 +220,9 @@ class Guidance:
         """The tracks both avoiding policies act on: confirmed ones, and tentative ones from ``tentative_min_hits``
         detections, or at once inside ``reflex_range_m`` of the ownship at ``p`` (m; imminent-threat reflex:
         position only, the probe's covariance covers the velocity). A lone detection is mostly clutter, and under
-        the battery's 2-of-15 confirmation its tentative track lives 1.5 s."""
+        the battery's 2-of-15 confirmation its tentative track lives 1.5 s. The detection counts (kept whatever
+        ``tentative_min_hits``; the track memory's ``pending_memory_min_hits`` reads them) are the distinct detection
+        times seen in the tracker outputs, so guidance must step at least at the scan rate (both 10 Hz)."""
         pc = self.cfg.predictive
         for tr in tracks:  # detections per track = distinct detection times seen in the tracker outputs
             last, n = self._hits.get(tr.track_id, (None, 0))
