@@ -99,22 +99,28 @@ def test_closed_loop_head_on_at_low_closing_speed_predictive_keeps_well_clear_un
 
 def test_leading_the_autopilot_on_the_return_cuts_the_overshoot_past_the_path():
     # The slow head-on above, flown through the fitted ArduCopter model: without the lead on the return re-plan the
-    # vehicle lags the spline by the autopilot's shaping delay and swings 1.0 m past the path after the hand-back
-    # (a second excursion that lengthens the time to return); leading it as while avoiding keeps it to 0.63 m.
-    # (0.76 / 0.47 m and 10.9 / 8.7 s to return under the tracker's old loose acceleration prior, which stepped
-    # aside sooner and further here: 5.9 m against 5.3 m.)
+    # vehicle lags the spline by the autopilot's shaping delay and swings past the path after the hand-back (a
+    # second excursion that lengthens the time to return). With the intruder's first track (2 detections, lost at
+    # 4.1 s and re-acquired as a second one) kept pending (pending_memory_min_hits 1), the ownship steps 7.0 m aside
+    # and swings 0.85 m past, 0.52 m with the lead (return 11.7 / 10.9 s). Under the default the lost pair is
+    # dropped, the step aside is 6.5 m and the swing 0.52 / 0.44 m (return 10.8 / 9.1 s): too small an overshoot
+    # to show the lead's effect on it, so the overshoot is tested on the former and the return time on both.
     spec = _head_on(1.0, 0.3, after=24.0)
     out = {}
-    for lead in (False, True):
-        g = GuidanceConfig.from_mapping({"predictive": {"lead_while_returning": lead}})
-        r = run_encounter(spec, "predictive", EncounterConfig(), g, keep_series=True)
-        dev, _ = _path_distance(r["series"]["own_m"], r["series"]["nominal_m"])
-        after_peak = dev[int(np.argmax(dev)):]
-        back = np.flatnonzero(after_peak < 0.5)
-        assert back.size and r["returned"] and not r["lowc"] and r["peak_jerk_mps3"] <= 5.0
-        out[lead] = (float(after_peak[back[0]:].max()), r["return_time_s"])
-    assert out[False][0] > 0.7 and out[True][0] < 0.7 * out[False][0]
-    assert out[True][1] < out[False][1] - 0.5
+    for pm in (1, None):
+        for lead in (False, True):
+            pred = {"lead_while_returning": lead} | ({"pending_memory_min_hits": pm} if pm else {})
+            r = run_encounter(spec, "predictive", EncounterConfig(), GuidanceConfig.from_mapping({"predictive": pred}),
+                              keep_series=True)
+            dev, _ = _path_distance(r["series"]["own_m"], r["series"]["nominal_m"])
+            after_peak = dev[int(np.argmax(dev)):]
+            back = np.flatnonzero(after_peak < 0.5)
+            assert back.size and r["returned"] and not r["lowc"] and r["peak_jerk_mps3"] <= 5.0
+            out[pm, lead] = (float(after_peak[back[0]:].max()), r["return_time_s"])
+    assert out[1, False][0] > 0.7 and out[1, True][0] < 0.7 * out[1, False][0], out
+    for pm in (1, None):
+        assert out[pm, True][1] < out[pm, False][1] - 0.5, out
+        assert out[pm, True][0] <= out[pm, False][0], out
 
 
 def test_the_full_lidar_simulation_senses_through_the_point_cloud_and_the_perception_chain():
