@@ -101,7 +101,9 @@ def test_kill_loses_at_most_the_last_second(killed_run):
         msgs = list(jr)
     sp = [m for m in msgs if m.topic == TOPICS["setpoint"]]
     tel = [m for m in msgs if m.topic == TOPICS["telemetry"]]
-    assert t_kill - sp[-1].t_ns <= 1.25e9
+    # (the newest setpoint: the kill, or the last one the autopilot got if the run stopped streaming before it; on a
+    # starved machine the navigation can go stale, the supervisor hold and hand over to LOITER, and stop sending)
+    assert min(t_kill, received[-1]) - sp[-1].t_ns <= 1.25e9
     # every setpoint the autopilot got up to a second before the kill is in the bag, as it was sent (NED)
     assert len(sp) >= sum(1 for t in received if t < t_kill - 1.25e9)
     s = sp[-1].value
