@@ -412,6 +412,26 @@ def test_nan_detections_are_refused():
         build_tracker().step(NS, [d])
 
 
+def test_bad_detection_covariances_are_refused_and_rounding_is_not():
+    from hw.errors import RecordError
+
+    def with_cov(c):
+        return Detection(t_ns=NS, position_world_m=np.zeros(3), cov_world_m2=np.array(c, dtype=float))
+
+    with pytest.raises(RecordError, match="Detection.cov_world_m2: not symmetric"):
+        with_cov([[0.04, 0.01, 0.0], [0.0, 0.04, 0.0], [0.0, 0.0, 0.04]])
+    with pytest.raises(RecordError, match="Detection.cov_world_m2: not positive semi-definite"):
+        with_cov(np.diag([0.04, -0.01, 0.04]))
+    with pytest.raises(RecordError, match="Detection.cov_world_m2: non-finite"):
+        with_cov(np.diag([0.04, np.inf, 0.04]))
+    with pytest.raises(RecordError, match=r"Detection.cov_world_m2: expected shape \(3, 3\)"):
+        with_cov(np.eye(2))
+    # Asymmetry within rounding (1e-6 relative) passes, as np.allclose(a, a.T, rtol=1e-6, atol=1e-12) did.
+    c = np.diag([0.04, 0.04, 0.04])
+    c[0, 1], c[1, 0] = 0.01, 0.01 * (1.0 + 5e-7)
+    assert with_cov(c).cov_world_m2[1, 0] == c[1, 0]
+
+
 def test_config_rejects_impossible_confirmation():
     with pytest.raises(ValueError, match="confirm_m"):
         TrackerConfig(confirm_m=5, confirm_n=3)
