@@ -140,6 +140,11 @@ def saa_eval(
         console.print("predictive NMACs inside the envelope, in hindsight (a probe with the intruder's track had a "
                       "candidate clear of its true path / the first such probe was already too late / never "
                       "tracked): " + ", ".join(f"{k}: {v}" for k, v in hs.items()))
+    rs = report["feasible"].get("predictive", {}).get("nmac_resolvable")
+    if rs is not None:
+        console.print("predictive NMACs inside the envelope, with perfect knowledge (some constant setpoint from the "
+                      "first detectable scan, through the latency and the autopilot model, clears the true path / "
+                      "none does): " + ", ".join(f"{k}: {v}" for k, v in rs.items() if k != "not checked"))
     console.print(f"wrote {out}/metrics.json, report.json, encounters.csv, config.yaml and plots")
 
 

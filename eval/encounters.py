@@ -24,6 +24,11 @@ reaches its ``min_points`` on ``detect_run_scans`` consecutive scans (a tracker 
 along the unequipped flight (before any reaction all policies fly the same path).
 
 Every encounter stays in the unequipped and potential-field statistics; the envelope only splits them.
+
+Two diagnoses of the predictive policy's NMACs are reported beside the envelope, never instead of it: "hindsight"
+(could some candidate of one of the policy's own probes have cleared the true intruder path) and, inside the envelope,
+:func:`resolvable_margin` (could any constant setpoint, commanded from the first detectable scan with perfect
+knowledge of the intruder's path, have cleared it on this vehicle at all).
 """
 
 from __future__ import annotations
@@ -58,6 +63,7 @@ __all__ = [
     "write_encounter_table",
     "write_plots",
     "plot_example",
+    "resolvable_margin",
     "run_all_policies",
     "run_battery",
     "run_encounter",
@@ -556,7 +562,7 @@ def feasibility(
     time) before the NMAC, or before the closest approach when the unequipped flight has no NMAC (a detection flicker
     far out, followed by a blind stretch longer than a track survives, does not give a usable track).
     Returns ``{"feasible", "reason", "detect_range_m", "closing_speed_mps", "required_range_m", "feasible_jerk",
-    "required_range_jerk_m"}``; reason is ``"ok"``, ``"never detectable"`` or ``"detected too late for the closing
+    "required_range_jerk_m", "detect_step"}`` (detect_step: the index of that scan in the paths, -1 if none); reason is ``"ok"``, ``"never detectable"`` or ``"detected too late for the closing
     speed"``. ``feasible`` / ``required_range_m`` are the issue's definition, unchanged. ``feasible_jerk`` /
     ``required_range_jerk_m`` are a second, jerk-aware envelope reported beside it: a jerk-limited vehicle
     reaches a_max only a_max / j_max after the command acts, which costs about v_c a_max / (2 j_max) more range
@@ -589,7 +595,7 @@ def feasibility(
     if hits.size == 0:
         return dict(feasible=False, reason="never detectable", detect_range_m=float("nan"),
                     closing_speed_mps=float("nan"), required_range_m=float("nan"), feasible_jerk=False,
-                    required_range_jerk_m=float("nan"))
+                    required_range_jerk_m=float("nan"), detect_step=-1)
     k = start + int(hits[0])
     k2 = min(k + 1, len(r) - 1)
     k1 = max(k2 - 1, 0)
@@ -600,13 +606,33 @@ def feasibility(
     ok = bool(r[k] >= need)
     return dict(feasible=ok, reason="ok" if ok else "detected too late for the closing speed",
                 detect_range_m=float(r[k]), closing_speed_mps=v_c, required_range_m=float(need),
-                feasible_jerk=bool(r[k] >= need_j), required_range_jerk_m=float(need_j))
+                feasible_jerk=bool(r[k] >= need_j), required_range_jerk_m=float(need_j), detect_step=int(k))
 
 
 # ------------------------------------------------------------------------------------------------------ one run
 def _guidance_config(policy: str, base: GuidanceConfig | None) -> GuidanceConfig:
     base = base or GuidanceConfig()
     return base.model_copy(update={"policy": policy})
+
+
+def _start_flight(spec: EncounterSpec, cfg: EncounterConfig, g: GuidanceConfig):
+    """(mission spline, autopilot model cruising at the start, actuation delay s) of one encounter's flight."""
+    from eval.autopilot_model import AutopilotModel, VelocitySetpoint, arducopter_params
+
+    v0 = np.array([spec.own_speed_mps, 0.0, 0.0])
+    mission = CubicSplineTrajectory.from_waypoints(
+        spec.waypoints_m, spec.own_speed_mps, start_velocity_mps=v0, max_accel_mps2=0.8 * g.limits.max_accel_mps2
+    )
+    # The ownship is already cruising when the encounter starts: the autopilot has been flying the cruise setpoint
+    # for longer than the setpoint pipeline's delay, so nothing it receives in the first scans makes it brake.
+    ap = AutopilotModel("arducopter", arducopter_params(substep_s=cfg.autopilot_substep_s), t0_s=-1.0,
+                        position_enu_m=spec.waypoints_m[0] - v0, velocity_enu_mps=v0)
+    ap.step(1.0, VelocitySetpoint(v0))
+    # End-to-end latency: scan -> tracker output (sensing_delay_s, on the scan grid) -> setpoint -> link
+    # (act_delay) -> the autopilot's own transport delay (its fitted delay_s) -> the vehicle moves.
+    act_delay = (cfg.actuation_delay_s if cfg.actuation_delay_s is not None
+                 else max(g.latency_s - cfg.sensing_delay_s - ap.params.delay_s, 0.0))
+    return mission, ap, act_delay
 
 
 def run_encounter(
@@ -617,23 +643,15 @@ def run_encounter(
     keep_series: bool = False,
 ) -> dict:
     """Fly one encounter under one policy; returns its metrics (and the time series when ``keep_series``)."""
-    from eval.autopilot_model import AutopilotModel, VelocitySetpoint, arducopter_params
+    from eval.autopilot_model import VelocitySetpoint
 
     if policy not in POLICIES:
         raise ConfigError(f"run_encounter: unknown policy {policy!r} (known: {POLICIES})")
     cfg = cfg or EncounterConfig()
     g = _guidance_config(policy, gcfg)
     dt = cfg.dt_s
-    v0 = np.array([spec.own_speed_mps, 0.0, 0.0])
-    mission = CubicSplineTrajectory.from_waypoints(
-        spec.waypoints_m, spec.own_speed_mps, start_velocity_mps=v0, max_accel_mps2=0.8 * g.limits.max_accel_mps2
-    )
+    mission, ap, act_delay = _start_flight(spec, cfg, g)
     guid = Guidance(mission, g)
-    # The ownship is already cruising when the encounter starts: the autopilot has been flying the cruise setpoint
-    # for longer than the setpoint pipeline's delay, so nothing it receives in the first scans makes it brake.
-    ap = AutopilotModel("arducopter", arducopter_params(substep_s=cfg.autopilot_substep_s), t0_s=-1.0,
-                        position_enu_m=spec.waypoints_m[0] - v0, velocity_enu_mps=v0)
-    ap.step(1.0, VelocitySetpoint(v0))
     model = _detection_model(cfg.clutter)
     rng = np.random.default_rng(spec.seed)  # same sensing draws for every policy
     lidar = _LidarSensing(spec, cfg, rng) if (cfg.sensing == "lidar" and policy != "none") else None
@@ -649,10 +667,6 @@ def run_encounter(
     delay_ns = int(round(cfg.sensing_delay_s * 1e9))
     dt_ns = int(round(dt * 1e9))
     state = ap.state()
-    # End-to-end latency: scan -> tracker output (sensing_delay_s, on the scan grid) -> setpoint -> link
-    # (act_delay) -> the autopilot's own transport delay (its fitted delay_s) -> the vehicle moves.
-    act_delay = (cfg.actuation_delay_s if cfg.actuation_delay_s is not None
-                 else max(g.latency_s - cfg.sensing_delay_s - ap.params.delay_s, 0.0))
     n_det = 0
     hindsight: list[tuple[int, float]] = []  # (step, best hindsight NMAC margin) of the probes with an intruder track
     for k in range(K):
@@ -726,6 +740,79 @@ def hindsight_best_margin(g: GuidanceConfig, probe: tuple, intruder_m: np.ndarra
     rel = own - intruder_m[k][None]
     m = np.maximum(np.hypot(rel[..., 0], rel[..., 1]) / vol.nmac_h_m, np.abs(rel[..., 2]) / vol.nmac_v_m) - 1.0
     return float(m.min(axis=1).max())
+
+
+def resolvable_margin(
+    spec: EncounterSpec,
+    cfg: EncounterConfig,
+    gcfg: GuidanceConfig | None,
+    detect_step: int,
+    window_s: float = 6.0,
+    n_headings: int = 36,
+    speed_fractions: Sequence[float] = (0.25, 0.5, 0.75, 1.0),
+) -> float:
+    """Perfect-knowledge check of one encounter: could any constant velocity setpoint have avoided its NMAC?
+
+    The ownship flies the nominal (the unequipped flight) up to the first guidance step that can hold the scan
+    ``detect_step`` (the envelope's "first becomes detectable", :func:`feasibility`: that scan plus
+    ``sensing_delay_s``). From there each setpoint of a grid (``n_headings`` directions x ``speed_fractions`` of
+    the speed limit x level, +-1 m/s and +-the vertical limit, plus a stop) is commanded every step, through the
+    actuation delay and the fitted autopilot model, for ``window_s``; the intruder is its TRUE path. Returns the
+    best over the grid of the NMAC-cylinder margin min over [detect_step, end of window] of
+    max(d_h / NMAC_h, d_v / NMAC_v) - 1. Negative: no constant setpoint avoids the NMAC even knowing where the
+    intruder will be, so the encounter is unresolvable for this vehicle with this latency whatever the kinematic
+    envelope says (its formula brakes the closing speed away, which a head-on or crossing intruder's own speed does
+    not allow). Not a bound over every command sequence, but full authority from the first usable scan is close to
+    the best a velocity-setpoint interface can do.
+    """
+    import copy
+
+    from eval.autopilot_model import VelocitySetpoint
+
+    g = _guidance_config("none", gcfg)
+    dt = cfg.dt_s
+    dt_ns = int(round(dt * 1e9))
+    intruder = spec.intruder_m
+    K = len(intruder)
+    if not 0 <= detect_step < K:
+        raise ValueError(f"resolvable_margin: detect_step {detect_step} outside the encounter's {K} steps")
+    vol = g.volumes
+
+    def margin(p: np.ndarray, k: int) -> float:
+        rel = intruder[k] - p
+        return max(math.hypot(rel[0], rel[1]) / vol.nmac_h_m, abs(rel[2]) / vol.nmac_v_m) - 1.0
+
+    mission, ap, act_delay = _start_flight(spec, cfg, g)
+    guid = Guidance(mission, g)
+    k0 = min(detect_step + int(round(cfg.sensing_delay_s / dt)), K - 1)
+    state = ap.state()
+    m_before = math.inf  # on the nominal between the detectable scan and the first setpoint that can act on it
+    for k in range(k0):
+        if k >= detect_step:
+            m_before = min(m_before, margin(state.position_enu_m, k))
+        out = guid.step(k * dt_ns, NavState(k * dt_ns, state.position_enu_m, state.velocity_enu_mps, state.yaw_rad),
+                        [], k * dt_ns)
+        ap.receive(VelocitySetpoint(out.velocity_enu_mps, out.yaw_rate_radps), ap.t_s + act_delay)
+        state = ap.step(dt)
+    vmax, vz_max = g.limits.max_speed_mps, g.limits.max_vertical_speed_mps
+    climbs = sorted({0.0, -min(1.0, vz_max), min(1.0, vz_max), -vz_max, vz_max})
+    cands = [np.zeros(3)] + [np.array([f * vmax * math.cos(h), f * vmax * math.sin(h), vz])
+                             for h in np.linspace(0.0, 2.0 * math.pi, n_headings, endpoint=False)
+                             for f in speed_fractions for vz in climbs]
+    k_end = min(K, k0 + int(round(window_s / dt)) + 1)
+    best = -math.inf
+    for c in cands:
+        a = copy.deepcopy(ap)
+        st, m = a.state(), m_before
+        sp = VelocitySetpoint(c, 0.0)
+        for k in range(k0, k_end):
+            m = min(m, margin(st.position_enu_m, k))
+            if m <= best:  # cannot beat the best so far
+                break
+            a.receive(sp, a.t_s + act_delay)
+            st = a.step(dt)
+        best = max(best, m)
+    return float(best)
 
 
 def _path_distance(points: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -802,6 +889,10 @@ def run_all_policies(spec: EncounterSpec, cfg: EncounterConfig, gcfg: GuidanceCo
         res[p] = r
     feas = feasibility(own_none, spec.intruder_m, spec.target, cfg.dt_s, gcfg or GuidanceConfig(),
                        cfg.detect_run_scans, cfg.clutter, seed=spec.seed)
+    if feas["feasible"] and res["predictive"]["nmac"]:
+        # An NMAC inside the envelope: was it resolvable at all (perfect knowledge, full authority)? Only for these
+        # few (~0.3 s of CPU each), not for the potential field's hundreds.
+        res["predictive"]["resolvable_margin"] = resolvable_margin(spec, cfg, gcfg, feas["detect_step"])
     return dict(index=spec.index, kind=spec.kind, target=spec.target, detail=spec.detail,
                 own_speed_mps=spec.own_speed_mps, closing_speed_nominal_mps=spec.closing_speed_nominal_mps,
                 feasibility=feas, results=res)
@@ -909,6 +1000,13 @@ def aggregate(rows: list[dict]) -> tuple[dict, dict]:
         # Hindsight split of the predictive NMACs (see run_encounter): could a candidate have avoided it at all?
         hs = [r["results"]["predictive"].get("hindsight", "") for r in sub if r["results"]["predictive"]["nmac"]]
         d["predictive"]["nmac_hindsight"] = {k: hs.count(k) for k in ("avoidable", "unavoidable", "never tracked")}
+        # Perfect-knowledge split of the envelope's predictive NMACs (resolvable_margin; checked inside it only).
+        rm = [r["results"]["predictive"].get("resolvable_margin") for r in sub if r["results"]["predictive"]["nmac"]]
+        d["predictive"]["nmac_resolvable"] = {
+            "resolvable": sum(m is not None and m >= 0.0 for m in rm),
+            "unresolvable": sum(m is not None and m < 0.0 for m in rm),
+            "not checked": sum(m is None for m in rm),
+        }
         return d
 
     def vc(r):
@@ -969,7 +1067,7 @@ def write_encounter_table(rows: list[dict], path: Path) -> None:
     """One CSV row per encounter and policy: labels, feasibility and every per-encounter metric."""
     metric_keys = ["min_sep_m", "min_sep_h_m", "nmac", "lowc", "contact", "max_dev_m", "extra_path_m",
                    "return_time_s", "returned", "peak_jerk_mps3", "peak_cmd_jerk_mps3", "peak_accel_mps2",
-                   "frac_avoiding", "frac_holding", "n_detections", "tracker", "hindsight"]
+                   "frac_avoiding", "frac_holding", "n_detections", "tracker", "hindsight", "resolvable_margin"]
     feas_keys = ["feasible", "reason", "detect_range_m", "closing_speed_mps", "required_range_m", "feasible_jerk",
                  "required_range_jerk_m"]
     with Path(path).open("w", newline="") as f:

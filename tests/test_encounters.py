@@ -216,6 +216,31 @@ def test_all_policies_share_one_encounter_and_the_aggregate_keeps_every_encounte
         assert (pr["hindsight"] in ("avoidable", "unavoidable", "never tracked")) == pr["nmac"]
     hs = report["all"]["predictive"]["nmac_hindsight"]
     assert sum(hs.values()) == report["all"]["predictive"]["nmac_count"]
+    # the perfect-knowledge check runs only on predictive NMACs inside the envelope (none here); the split counts
+    # every predictive NMAC, the ones outside the envelope as "not checked"
+    assert all("resolvable_margin" not in r["results"]["predictive"] for r in rows)
+    rs = report["all"]["predictive"]["nmac_resolvable"]
+    assert rs["not checked"] == report["all"]["predictive"]["nmac_count"] and rs["resolvable"] == rs["unresolvable"] == 0
+
+
+def test_resolvable_margin_tells_a_resolvable_encounter_from_one_no_setpoint_can_save():
+    from eval.encounters import resolvable_margin
+
+    cfg = EncounterConfig()
+    spec = _head_on(2.0, 2.0)  # closing at 4 m/s, range 4 (10 - t) m, dead centre
+    grid = dict(n_headings=12, speed_fractions=(1.0,))
+    # first usable scan at 16 m: a sidestep or a reversal clears the NMAC cylinder with room to spare
+    early = resolvable_margin(spec, cfg, None, 60, **grid)
+    # at 4.8 m the 0.5 s latency alone eats 2 m of it: no full-authority setpoint clears the cylinder (-0.79; from
+    # 8 m one does, just: +0.05, against the envelope formula's 7.2 m at 4 m/s)
+    late = resolvable_margin(spec, cfg, None, 88, **grid)
+    assert early > 0.5 and late < 0.0
+    assert resolvable_margin(spec, cfg, None, 88) < 0.0  # the default, finer grid does not find a way out either
+    # the margin counts the nominal flight between the scan and the first setpoint that can act on it: a scan
+    # taken inside the NMAC cylinder is unresolvable whatever follows
+    assert resolvable_margin(spec, cfg, None, 99, **grid) < -0.5
+    with pytest.raises(ValueError, match="detect_step -1 outside"):
+        resolvable_margin(spec, cfg, None, -1, **grid)
 
 
 def test_ray_is_optional_and_says_so_in_one_line(monkeypatch):
