@@ -562,11 +562,12 @@ def feasibility(
     time) before the NMAC, or before the closest approach when the unequipped flight has no NMAC (a detection flicker
     far out, followed by a blind stretch longer than a track survives, does not give a usable track).
     Returns ``{"feasible", "reason", "detect_range_m", "closing_speed_mps", "required_range_m", "feasible_jerk",
-    "required_range_jerk_m", "detect_step"}`` (detect_step: the index of that scan in the paths, -1 if none); reason is ``"ok"``, ``"never detectable"`` or ``"detected too late for the closing
-    speed"``. ``feasible`` / ``required_range_m`` are the issue's definition, unchanged. ``feasible_jerk`` /
-    ``required_range_jerk_m`` are a second, jerk-aware envelope reported beside it: a jerk-limited vehicle
-    reaches a_max only a_max / j_max after the command acts, which costs about v_c a_max / (2 j_max) more range
-    (the ramp's mean lag), so R_det >= v_c (t_latency + a_max / (2 j_max)) + v_c^2 / (2 a_max) + NMAC_h.
+    "required_range_jerk_m", "detect_step"}`` (detect_step: that scan's index in the paths, -1 if none); reason is
+    ``"ok"``, ``"never detectable"`` or ``"detected too late for the closing speed"``. ``feasible`` /
+    ``required_range_m`` are the issue's definition, unchanged. ``feasible_jerk`` / ``required_range_jerk_m`` are a
+    second, jerk-aware envelope reported beside it: a jerk-limited vehicle reaches a_max only a_max / j_max after
+    the command acts, which costs about v_c a_max / (2 j_max) more range (the ramp's mean lag), so
+    R_det >= v_c (t_latency + a_max / (2 j_max)) + v_c^2 / (2 a_max) + NMAC_h.
     """
     model = _detection_model(clutter)
     rel = intruder_m - own_m

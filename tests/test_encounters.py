@@ -220,7 +220,8 @@ def test_all_policies_share_one_encounter_and_the_aggregate_keeps_every_encounte
     # every predictive NMAC, the ones outside the envelope as "not checked"
     assert all("resolvable_margin" not in r["results"]["predictive"] for r in rows)
     rs = report["all"]["predictive"]["nmac_resolvable"]
-    assert rs["not checked"] == report["all"]["predictive"]["nmac_count"] and rs["resolvable"] == rs["unresolvable"] == 0
+    assert rs["not checked"] == report["all"]["predictive"]["nmac_count"]
+    assert rs["resolvable"] == rs["unresolvable"] == 0
 
 
 def test_resolvable_margin_tells_a_resolvable_encounter_from_one_no_setpoint_can_save():
@@ -241,6 +242,23 @@ def test_resolvable_margin_tells_a_resolvable_encounter_from_one_no_setpoint_can
     assert resolvable_margin(spec, cfg, None, 99, **grid) < -0.5
     with pytest.raises(ValueError, match="detect_step -1 outside"):
         resolvable_margin(spec, cfg, None, -1, **grid)
+
+
+def test_an_envelope_nmac_of_the_predictive_policy_gets_its_perfect_knowledge_verdict(monkeypatch):
+    import eval.encounters as enc
+
+    # The 5.5 m/s head-on is detected too late (the envelope leaves it out); declared feasible from the scan at 6 m,
+    # its predictive NMAC is checked, found unresolvable and counted so.
+    spec = _head_on(2.5, 3.0)
+    real = enc.feasibility
+    monkeypatch.setattr(enc, "feasibility", lambda *a, **k: {**real(*a, **k), "feasible": True, "detect_step": 89})
+    row = enc.run_all_policies(spec, EncounterConfig())
+    pr = row["results"]["predictive"]
+    assert pr["nmac"] and pr["resolvable_margin"] < 0.0
+    assert "resolvable_margin" not in row["results"]["potential_field"]
+    _, report = enc.aggregate([row])
+    assert report["feasible"]["predictive"]["nmac_resolvable"] == {"resolvable": 0, "unresolvable": 1,
+                                                                   "not checked": 0}
 
 
 def test_ray_is_optional_and_says_so_in_one_line(monkeypatch):
