@@ -126,7 +126,10 @@ class PredictiveConfig(_Strict):
     )
     sigma_scale: float = Field(2.0, ge=0, description="separation is reduced by this many position sigmas")
     max_sigma_m: float = Field(
-        1.0, ge=0, description="cap on the per-axis sigma used (far-horizon covariance would block every escape), m"
+        1.0, ge=0,
+        description="cap on the per-axis sigma used (far-horizon covariance would block every escape), m. 0.75 "
+        "(session 15, 400 encounters, seed 11): return p95 12.0 -> 10.8 s, dev p95 7.68 -> 6.75 m, but 3 new "
+        "envelope NMACs and LoWC 172 -> 198 of 400",
     )
     n_headings: int = Field(24, ge=4, le=180, description="sampled horizontal directions")
     speed_fractions: tuple[float, ...] = Field((0.1, 0.25, 0.45, 0.7, 1.0), description="of max_speed_mps")
@@ -374,12 +377,16 @@ class PredictiveConfig(_Strict):
     manoeuvre_turn_rate_radps: float = Field(
         0.0, ge=0, le=2.0,
         description="best effort: the NMAC margin that ranks the candidates is the worst over the predicted path "
-        "and that path bent by a turn at +-this rate from now (an intruder may manoeuvre; 0: straight only), rad/s",
+        "and that path bent by a turn at +-this rate from now (an intruder may manoeuvre; 0: straight only), rad/s. "
+        "0.4 (the battery's largest drawn turn rate; session 15, the 691 seed-7 envelope encounters): 19 NMACs "
+        "against 15 (7 new, 3 fixed)",
     )
     manoeuvre_probe_turn_rate_radps: float = Field(
         0.0, ge=0, le=2.0,
         description="the same turning hypotheses in the well-clear probe itself (conflict detection and the choice "
-        "among conflict-free candidates; 0: straight paths only), rad/s",
+        "among conflict-free candidates; 0: straight paths only), rad/s. 0.4 (session 15, the 691 seed-7 envelope "
+        "encounters): 22 NMACs against 15 (11 new, 4 fixed: 211, 292, 773, 855), dev p95 7.9 -> 9.7 m; only for "
+        "tracks coasting 0.5 s or more: 17 (3 new, 1 fixed)",
     )
     best_effort_margin_cap: float | None = Field(
         1.0, description="best effort: NMAC margins above this count alike (then the cost decides; None: no cap)"
@@ -431,7 +438,8 @@ class PredictiveConfig(_Strict):
         "fix, seed-7 battery with the pass boost: return p95 12.5 -> 12.3 s, envelope NMACs 32 -> 28)",
     )
     # return_timing "limits" measured on the seed-3 battery with offset_weight 2: return p95 12.7 -> 12.2 s, but
-    # the peak vehicle jerk reached 5.00 m/s^3 (4.94 with "speed"): off.
+    # the peak vehicle jerk reached 5.00 m/s^3 (4.94 with "speed"): off. Session 15 (jerk max 4.46-4.51 m/s^3, NMACs
+    # unchanged): return p95 seed 11 12.0 -> 11.8 s, seed 7 11.3 -> 11.5 s, seed 3 11.9 -> 12.2 s: noise, still off.
     return_accel_fraction: float = Field(0.8, gt=0, le=1.0, description="share of max_accel_mps2 the return may use")
     return_jerk_fraction: float = Field(
         0.5, gt=0, le=1.0, description="return_timing=limits: share of max_jerk_mps3 the return spline's own jerk may use"
