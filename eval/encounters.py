@@ -892,7 +892,7 @@ def run_all_policies(spec: EncounterSpec, cfg: EncounterConfig, gcfg: GuidanceCo
                        cfg.detect_run_scans, cfg.clutter, seed=spec.seed)
     if feas["feasible"] and res["predictive"]["nmac"]:
         # An NMAC inside the envelope: was it resolvable at all (perfect knowledge, full authority)? Only for these
-        # few (~0.3 s of CPU each), not for the potential field's hundreds.
+        # few (~1.3 s of CPU each, measured on seed 7), not for the potential field's hundreds.
         res["predictive"]["resolvable_margin"] = resolvable_margin(spec, cfg, gcfg, feas["detect_step"])
     return dict(index=spec.index, kind=spec.kind, target=spec.target, detail=spec.detail,
                 own_speed_mps=spec.own_speed_mps, closing_speed_nominal_mps=spec.closing_speed_nominal_mps,
