@@ -30,8 +30,8 @@ def _cov(name: str, c, n: int) -> np.ndarray:
         raise RecordError(f"{name}: expected shape ({n}, {n}), got {a.shape}")
     if not np.isfinite(a).all():
         raise RecordError(f"{name}: non-finite value(s)")
-    # np.allclose(a, a.T, rtol=1e-6, atol=1e-12) written out: with np.all/np.any this check took ~100 us a record
-    # (now ~45 us), 12 % of the encounter battery's time (every track output carries a covariance per prediction).
+    # np.allclose(a, a.T, rtol=1e-6, atol=1e-12) written out: through np.allclose / np.all this check took ~100 us a
+    # record, 12 % of the encounter battery's CPU (every track output carries a covariance per prediction); ~45 us now.
     if (np.abs(a - a.T) > 1e-12 + 1e-6 * np.abs(a.T)).any():
         raise RecordError(f"{name}: not symmetric")
     if (np.linalg.eigvalsh(0.5 * (a + a.T)) < -1e-9).any():
