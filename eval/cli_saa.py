@@ -148,5 +148,70 @@ def saa_eval(
     console.print(f"wrote {out}/metrics.json, report.json, encounters.csv, config.yaml and plots")
 
 
+def _same(a, b) -> bool:
+    """Deep equality of two battery rows (NaN equals NaN, arrays element-wise)."""
+    import math
+
+    import numpy as np
+
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return isinstance(b, (list, tuple)) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and np.array_equal(a, b, equal_nan=True)
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return a == b
+
+
+def bench_encounters(
+    encounters: int = typer.Option(24, "--encounters", min=1, help="Encounters to time: the first N of the draw."),
+    seed: int = typer.Option(7, "--seed", help="Seed of the draw (of 1000 encounters, as the official battery)."),
+    workers: int = typer.Option(0, "--workers", min=0, help="Processes of the parallel run (0 = all CPUs)."),
+) -> None:
+    """Battery throughput: the same encounters (all three policies each) run serially in this process as the
+    baseline, then over worker processes; the rows must be identical. Prints seconds per encounter, the speed-up
+    against the serial run and the projected time of a 1000-encounter battery."""
+    import time
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from eval import encounters as enc
+    from hw.errors import SaaError
+
+    console = Console()
+    ecfg = enc.EncounterConfig()
+    tracks_dir = _default_tracks()
+    real = enc.load_uav_tracks(tracks_dir, ecfg.dt_s) if tracks_dir.is_dir() else None
+    specs = enc.generate_encounters(max(1000, encounters), seed, ecfg, real)[:encounters]
+    n_workers = workers or (os.cpu_count() or 1)
+    t0 = time.perf_counter()
+    serial = enc.run_battery(specs, ecfg, workers=1)
+    t_serial = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    parallel = enc.run_battery(specs, ecfg, workers=n_workers)
+    t_par = time.perf_counter() - t0
+    differ = ([a["index"] for a, b in zip(serial, parallel, strict=True) if not _same(a, b)]
+              if len(serial) == len(parallel) else [r["index"] for r in serial])
+    table = Table(title=f"encounter battery, first {encounters} of seed {seed} (3 policies each"
+                        f"{'' if real else ', no real tracks'})")
+    for col in ("run", "wall s", "s / encounter", "x serial", "1000 encounters"):
+        table.add_column(col, justify="right")
+    for name, t in (("serial (baseline)", t_serial), (f"{n_workers} processes", t_par)):
+        table.add_row(name, f"{t:.1f}", f"{t / encounters:.2f}", f"{t_serial / t:.2f}",
+                      f"{t / encounters * 1000 / 60:.1f} min")
+    console.print(table)
+    if differ:
+        raise SaaError(f"bench encounters: the parallel run's rows differ from the serial run's for encounter(s) "
+                       f"{differ[:10]}")
+    console.print(f"the {encounters} rows of the parallel run are identical to the serial run's; parallel "
+                  f"efficiency {t_serial / t_par / n_workers:.2f} per process")
+
+
 def register(app: typer.Typer) -> None:
+    from eval.cli_bench import bench_app
+
     app.command("saa-eval")(saa_eval)
+    bench_app.command("encounters")(bench_encounters)

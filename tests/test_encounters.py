@@ -374,6 +374,35 @@ def test_saa_eval_command_writes_metrics_report_and_plots(tmp_path):
     assert lines[1:] == full
 
 
+def test_bench_encounters_times_serial_against_parallel_and_finds_them_identical(monkeypatch):
+    import eval.encounters as enc
+    from eval.cli import app
+    from eval.cli_saa import _same
+
+    res = CliRunner().invoke(app, ["bench", "encounters", "--encounters", "2", "--workers", "2"])
+    assert res.exit_code == 0, res.output
+    assert "serial (baseline)" in res.output and "2 processes" in res.output
+    assert "rows of the parallel run are identical to the serial run's" in res.output
+    # the comparison itself: NaN equals NaN, arrays compare element-wise, any other difference counts
+    a = {"x": float("nan"), "y": [1, np.array([0.5, np.nan])], "z": "ok"}
+    assert _same(a, {"x": float("nan"), "y": [1, np.array([0.5, np.nan])], "z": "ok"})
+    assert not _same(a, {"x": float("nan"), "y": [1, np.array([0.5, 0.0])], "z": "ok"})
+    assert not _same(a, {"x": 0.0, "y": [1, np.array([0.5, np.nan])], "z": "ok"})
+    assert not _same(a, {"x": float("nan"), "y": [1], "z": "ok"})
+    # a parallel run that comes back different is an error, not a figure
+    real = enc.run_battery
+    calls = []
+
+    def run_battery(specs, *a, **k):
+        rows = real(specs[:1], *a, **k) * len(specs)  # the first encounter's row, twice
+        calls.append(k.get("workers"))
+        return rows if len(calls) == 1 else [dict(r, index=r["index"] + 1) for r in rows]
+
+    monkeypatch.setattr(enc, "run_battery", run_battery)
+    res = CliRunner().invoke(app, ["bench", "encounters", "--encounters", "2", "--workers", "2"])
+    assert res.exit_code != 0 and "differ from the serial run's" in str(res.exception)
+
+
 def test_saa_eval_rejects_a_bad_config_before_flying(tmp_path):
     from eval.cli import app
 
