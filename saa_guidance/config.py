@@ -138,11 +138,22 @@ class PredictiveConfig(_Strict):
         (0.0, -1.0, 1.0, -1.5, 1.5), description="sampled climb rates, m/s (clipped to max_vertical_speed_mps)"
     )
     jerk_weight: float = Field(0.5, ge=0, description="weight of the command change (jerk proxy) in the cost")
-    commit_weight: float = Field(0.05, ge=0, description="best effort: penalty per (m/s)^2 of change from the last choice")
+    commit_weight: float = Field(
+        0.05, ge=0,
+        description="best effort: penalty per (m/s)^2 of change from the last choice (on entering best effort: "
+        "the last command, the nominal). Measured in session 16, only against a previous best-effort choice (on "
+        "entry, reversing in front of a slow head-on paid 0.8 for a margin gain of 0.1): seed 7, 691 envelope "
+        "encounters, 15 NMACs (154, 747 new; 394, 855 fixed), LoWC 174 -> 175, envelope return p95 11.85 -> "
+        "11.95 s, dev p95 7.88 -> 8.00 m; not adopted",
+    )
     best_effort_mean_weight: float = Field(
         0.2, ge=0,
         description="best effort: weight of the mean NMAC margin over the look-ahead; when the worst margin is the "
-        "same for every candidate (the intruder arrives before any command acts) it is what makes the escape big",
+        "same for every candidate (the intruder arrives before any command acts) it is what makes the escape big. "
+        "Ranking by the worst margin alone instead (this and the other terms only among the candidates at the best "
+        "worst margin; session 16, seed 7, 691 envelope encounters): 14 NMACs (205, 508 new; 773, 778, 855 "
+        "fixed), LoWC 174 -> 134, but envelope dev p95 7.88 -> 11.0 m and return p95 11.85 -> 13.3 s; within 0.05 "
+        "or 0.15 of the best, or only when the nominal is inside NMAC within 2-3 s: none of the 15 fixed",
     )
     best_effort_cost_weight: float = Field(0.002, ge=0, description="share of J in the best-effort ranking")
     best_effort_offset_cost: bool = Field(
@@ -418,7 +429,9 @@ class PredictiveConfig(_Strict):
         False,
         description="emergency escape: bypass the guidance command shaping when no candidate keeps well clear and "
         "the nominal is predicted inside NMAC within escape_horizon_s (the autopilot then answers with its own "
-        "jerk limit, 5.26 m/s^3 on the fitted ArduCopter: above the 5 m/s^3 limit; the lead does the same job within it)",
+        "jerk limit, 5.26 m/s^3 on the fitted ArduCopter: above the 5 m/s^3 limit; the lead does the same job within "
+        "it). On (session 16, the 15 envelope NMACs of seed 7): 340 fixed, none new, but vehicle jerk up to 7.2 "
+        "m/s^3",
     )
     escape_horizon_s: float = Field(3.0, gt=0, le=30.0, description="time-to-NMAC that triggers the escape, s")
     return_min_s: float = Field(2.0, gt=0, description="shortest return re-plan, s")

@@ -32,10 +32,10 @@ plus ``best_effort_wc_weight`` x its mean well-clear intrusion (negative part of
 Manoeuvres and uncertainty (session 4). The intruder may turn: with ``manoeuvre_probe_turn_rate_radps`` (well-clear
 probe) and ``manoeuvre_turn_rate_radps`` (best-effort NMAC ranking) each track also contributes its predicted path
 bent by a coordinated turn at +-w from now, and a candidate must hold against all three. The best-effort NMAC
-margin uses ``best_effort_sigma_factor`` x the sigma shrink (0 by default: the shrink, up to 2 m, exceeded the 1 m
-NMAC half-height and hid every vertical escape). A young track's loose, jumping velocity is replaced upstream by a
-constant-velocity fit to its own positions (``Guidance``, ``PredictiveConfig.velocity_window_s``; see
-:func:`fit_velocity`).
+margin uses ``best_effort_sigma_factor`` x the sigma shrink (0 lets vertical escapes rank: the shrink, up to 2 m,
+exceeds the 1 m NMAC half-height; 1, the full shrink, is the default, as 0 did not reduce NMACs). A young track's
+loose, jumping velocity is replaced upstream by a constant-velocity fit to its own positions (``Guidance``,
+``PredictiveConfig.velocity_window_s``; see :func:`fit_velocity`).
 
 Deviation (session 5). ``offset_weight`` (0.5) adds to J the candidate's mean squared predicted offset from the
 mission path line over the look-ahead (backing away along the line counts as offset too): with the velocity cost
