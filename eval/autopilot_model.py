@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -224,33 +224,26 @@ def _sqrt_controller(error: float, p: float, second_ord_lim: float, dt: float) -
     return max(-lim, min(lim, out))
 
 
-@dataclass
 class _Axis:
-    """Jerk/acceleration-limited reference of one vector channel (2-D horizontal or 1-D vertical) plus lag."""
+    """Jerk/acceleration-limited reference of one vector channel (2-D horizontal or 1-D vertical) plus lag.
 
-    accel_max: float
-    jerk_max: float
-    tau: float
-    v_ref: np.ndarray
-    a_ref: np.ndarray
-    v: np.ndarray
-    a: np.ndarray = field(default=None)  # type: ignore[assignment]
+    The state (reference velocity and acceleration, velocity, acceleration) is kept in plain float lists: this runs
+    5 x per setpoint per policy per encounter, and numpy's per-call overhead on 1- and 2-vectors was most of the
+    battery's autopilot time. Same maths as the vector form in the module docstring.
+    """
 
-    def __post_init__(self) -> None:
-        if self.a is None:
-            self.a = np.zeros_like(self.v)
+    __slots__ = ("accel_max", "jerk_max", "tau", "v_ref", "a_ref", "v", "a")
 
-    def step(self, v_target: np.ndarray, dt: float) -> None:
-        # Plain floats: this runs 5 x per setpoint per policy per encounter, and numpy's per-call overhead on 1- and
-        # 2-vectors was most of the battery's autopilot time. Same maths as the vector form in the class docstring.
-        if len(self.v) == 2:
-            self._step2(float(v_target[0]), float(v_target[1]), dt)
-        else:
-            self._step1(float(v_target[0]), dt)
+    def __init__(self, accel_max: float, jerk_max: float, tau: float, v_ref, a_ref, v) -> None:
+        self.accel_max, self.jerk_max, self.tau = float(accel_max), float(jerk_max), float(tau)
+        self.v_ref = [float(x) for x in v_ref]
+        self.a_ref = [float(x) for x in a_ref]
+        self.v = [float(x) for x in v]
+        self.a = [0.0] * len(self.v)
 
     def _step1(self, vt: float, dt: float) -> None:
         a_max, j_max = self.accel_max, self.jerk_max
-        vr, ar, v = float(self.v_ref[0]), float(self.a_ref[0]), float(self.v[0])
+        vr, ar, v = self.v_ref[0], self.a_ref[0], self.v[0]
         err = vt - vr
         n = abs(err)
         a_cmd = math.copysign(_sqrt_controller(n, j_max / a_max, j_max, dt), err) if n > 1e-12 else 0.0
@@ -259,14 +252,14 @@ class _Axis:
         ar += da
         vr += ar * dt
         v_new = vr + (v - vr) * math.exp(-dt / self.tau) if self.tau > 0.0 else vr
-        self.a = np.array([(v_new - v) / dt])
-        self.v_ref, self.a_ref, self.v = np.array([vr]), np.array([ar]), np.array([v_new])
+        self.a = [(v_new - v) / dt]
+        self.v_ref, self.a_ref, self.v = [vr], [ar], [v_new]
 
     def _step2(self, tx: float, ty: float, dt: float) -> None:
         a_max, j_max = self.accel_max, self.jerk_max
-        vrx, vry = float(self.v_ref[0]), float(self.v_ref[1])
-        arx, ary = float(self.a_ref[0]), float(self.a_ref[1])
-        vx, vy = float(self.v[0]), float(self.v[1])
+        vrx, vry = self.v_ref
+        arx, ary = self.a_ref
+        vx, vy = self.v
         ex, ey = tx - vrx, ty - vry
         n = math.hypot(ex, ey)
         if n > 1e-12:
@@ -306,8 +299,8 @@ class _Axis:
             nx, ny = vrx + (vx - vrx) * e, vry + (vy - vry) * e
         else:
             nx, ny = vrx, vry
-        self.a = np.array([(nx - vx) / dt, (ny - vy) / dt])
-        self.v_ref, self.a_ref, self.v = np.array([vrx, vry]), np.array([arx, ary]), np.array([nx, ny])
+        self.a = [(nx - vx) / dt, (ny - vy) / dt]
+        self.v_ref, self.a_ref, self.v = [vrx, vry], [arx, ary], [nx, ny]
 
 
 class AutopilotModel:
@@ -430,8 +423,8 @@ class AutopilotModel:
 
     def state(self) -> AutopilotState:
         """The current state (copies)."""
-        vel = np.concatenate([self._xy.v, self._z.v])
-        acc = np.concatenate([self._xy.a, self._z.a])
+        vel = np.array(self._xy.v + self._z.v)
+        acc = np.array(self._xy.a + self._z.a)
         return AutopilotState(
             t_s=self.t_s,
             position_enu_m=self._pos.copy(),
@@ -467,19 +460,24 @@ class AutopilotModel:
                     self._on_timeout(t_next)
             if self._following(t_next):
                 v_t = self._active.velocity_enu_mps
+                tx, ty, tz = float(v_t[0]), float(v_t[1]), float(v_t[2])
                 yr_t = self._active.yaw_rate_radps
             else:
-                v_t = np.zeros(3)
+                tx = ty = tz = 0.0
                 yr_t = 0.0
-            sxy = float(np.hypot(v_t[0], v_t[1]))
-            v_xy = v_t[:2] * (p.speed_max_xy_mps / sxy) if sxy > p.speed_max_xy_mps else v_t[:2]
-            v_z = np.array([min(max(v_t[2], -p.descent_max_mps), p.climb_max_mps)])
+            sxy = math.hypot(tx, ty)
+            if sxy > p.speed_max_xy_mps:
+                f = p.speed_max_xy_mps / sxy
+                tx, ty = tx * f, ty * f
             yr_t = min(max(yr_t, -p.yaw_rate_max_radps), p.yaw_rate_max_radps)
-            v_before = np.concatenate([self._xy.v, self._z.v])
-            self._xy.step(v_xy, dt)
-            self._z.step(v_z, dt)
-            v_after = np.concatenate([self._xy.v, self._z.v])
-            self._pos += 0.5 * (v_before + v_after) * dt
+            (bx, by), bz = self._xy.v, self._z.v[0]
+            self._xy._step2(tx, ty, dt)
+            self._z._step1(min(max(tz, -p.descent_max_mps), p.climb_max_mps), dt)
+            (ax_, ay_), az_ = self._xy.v, self._z.v[0]
+            pos = self._pos
+            pos[0] += 0.5 * (bx + ax_) * dt
+            pos[1] += 0.5 * (by + ay_) * dt
+            pos[2] += 0.5 * (bz + az_) * dt
             dyr = max(-p.yaw_accel_max_radps2 * dt, min(p.yaw_accel_max_radps2 * dt, yr_t - self._yr_ref))
             self._yr_ref += dyr
             yr_old = self._yr
