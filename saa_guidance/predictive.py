@@ -169,7 +169,9 @@ def ownship_positions(
         frac_acc = np.where(t_ramp[:, None] > 1e-9, r**2 / (2.0 * np.maximum(t_ramp[:, None], 1e-9)), 0.0)
     # p = p0 + v0 tau + dv * [r^2 / (2 t_ramp) + (s - r)]
     gain = frac_acc + (s - r)  # (K, T)
-    return p0 + taus_s[None, :, None] * v0 + gain[:, :, None] * dv[:, None, :]
+    out = gain[:, :, None] * dv[:, None, :]
+    out += p0 + taus_s[:, None] * v0  # in place: the (K, T, 3) sum was half this function's time
+    return out
 
 
 def _intruder_bands(
