@@ -82,27 +82,40 @@ class StackedModel:
 
     def __init__(self, f1, q1, max_cache: int = 256) -> None:
         self._f1, self._q1 = f1, q1
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per-axis (F1, Q1), the first max_cache steps
+        self._full: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # their (F, Q), built when a caller needs them
         self._max = max_cache
+
+    def _axis(self, dt_s: float) -> tuple[int, np.ndarray, np.ndarray, bool]:
+        """(key, F1, Q1, cached) for a step of ``dt_s``."""
+        key = int(round(dt_s * 1e9))
+        hit = self._cache.get(key)
+        if hit is not None:
+            return key, hit[0], hit[1], True
+        F1, Q1 = self._f1(dt_s), self._q1(dt_s)
+        if len(self._cache) < self._max:
+            self._cache[key] = (F1, Q1)
+            return key, F1, Q1, True
+        return key, F1, Q1, False
 
     def get(self, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(F (3n, 3n), Q (3n, 3n), F1 (n, n), Q1 (n, n)) for a step of ``dt_s``."""
-        key = int(round(dt_s * 1e9))
-        hit = self._cache.get(key)
-        if hit is None:
-            F1, Q1 = self._f1(dt_s), self._q1(dt_s)
+        key, F1, Q1, cached = self._axis(dt_s)
+        full = self._full.get(key) if cached else None
+        if full is None:
             I3 = np.eye(3)
-            hit = (np.kron(F1, I3), np.kron(Q1, I3), F1, Q1)
-            if len(self._cache) < self._max:
-                self._cache[key] = hit
-        return hit
+            full = (np.kron(F1, I3), np.kron(Q1, I3))
+            if cached:
+                self._full[key] = full
+        return full[0], full[1], F1, Q1
 
     def predict_positions(self, x: np.ndarray, P: np.ndarray, dts_s: np.ndarray):
         """Positions (H, 3), position covariances (H, 3, 3) and velocities (H, 3) at ``dts_s`` ahead of (x, P),
         using only the position/velocity rows of F (no full propagation)."""
         n = x.size // 3
-        rows = np.array([self.get(float(h))[2][:2] for h in dts_s])  # (H, 2, n): position and velocity rows
-        qpp = np.array([self.get(float(h))[3][0, 0] for h in dts_s])
+        per_axis = [self._axis(float(h)) for h in dts_s]  # (the 3n x 3n F and Q are not needed here)
+        rows = np.array([e[1][:2] for e in per_axis])  # (H, 2, n): position and velocity rows
+        qpp = np.array([e[2][0, 0] for e in per_axis])
         xb = x.reshape(n, 3)
         Pb = P.reshape(n, 3, n, 3).transpose(0, 2, 1, 3)  # (n, n, 3, 3) blocks
         pos = rows[:, 0, :] @ xb
