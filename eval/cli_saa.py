@@ -185,6 +185,7 @@ def bench_encounters(
     ecfg = enc.EncounterConfig()
     tracks_dir = _default_tracks()
     real = enc.load_uav_tracks(tracks_dir, ecfg.dt_s) if tracks_dir.is_dir() else None
+    # the first N of a 1000-encounter draw: the same encounters as the official battery's first N
     specs = enc.generate_encounters(max(1000, encounters), seed, ecfg, real)[:encounters]
     n_workers = workers or (os.cpu_count() or 1)
     t0 = time.perf_counter()
@@ -195,7 +196,7 @@ def bench_encounters(
     t_par = time.perf_counter() - t0
     differ = ([a["index"] for a, b in zip(serial, parallel, strict=True) if not _same(a, b)]
               if len(serial) == len(parallel) else [r["index"] for r in serial])
-    table = Table(title=f"encounter battery, first {encounters} of seed {seed} (3 policies each"
+    table = Table(title=f"encounter battery, first {encounters} of seed {seed} ({len(enc.POLICIES)} policies each"
                         f"{'' if real else ', no real tracks'})")
     for col in ("run", "wall s", "s / encounter", "x serial", "1000 encounters"):
         table.add_column(col, justify="right")

@@ -765,7 +765,7 @@ def resolvable_margin(
     envelope says (its formula brakes the closing speed away, which a head-on or crossing intruder's own speed does
     not allow). Not a bound over every command sequence, but full authority from the first usable scan is close to
     the best a velocity-setpoint interface can do: re-planning the best constant setpoint every 0.5 s for 3 s, and
-    refining it by a pattern search down to 1 deg, raised the four negative seed-7 margins by at most 0.005 (none
+    refining it by a pattern search down to 1.25 deg, raised the four negative seed-7 margins by at most 0.005 (none
     above -0.03; session 16, not kept: 2.5x the cost). A closed loop can still beat it when its detections start
     before the envelope's first detectable scan (probability >= 0.5), as one variant did on seed-7 encounter 394.
     """
