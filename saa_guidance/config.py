@@ -308,7 +308,9 @@ class PredictiveConfig(_Strict):
     tentative_min_hits: int = Field(
         2, ge=1, le=10,
         description="a tentative track is avoided once it has this many detections, by both avoiding policies (1: "
-        "at once; 2 rejects most single-scan clutter at the price of one scan)",
+        "at once; 2 rejects most single-scan clutter at the price of one scan). 1 (session 16, seed 7, the 691 "
+        "envelope encounters): 22 NMACs against 15 (5 fixed, 12 new: escapes from single clutter detections), "
+        "return p95 11.85 -> 15.1 s, 106 flights not back on the path",
     )
     track_memory_s: float = Field(
         1.5, ge=0, le=5.0,
