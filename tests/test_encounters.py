@@ -389,14 +389,12 @@ def test_bench_encounters_times_serial_against_parallel_and_finds_them_identical
     assert not _same(a, {"x": float("nan"), "y": [1, np.array([0.5, 0.0])], "z": "ok"})
     assert not _same(a, {"x": 0.0, "y": [1, np.array([0.5, np.nan])], "z": "ok"})
     assert not _same(a, {"x": float("nan"), "y": [1], "z": "ok"})
-    # a parallel run that comes back different is an error, not a figure
-    real = enc.run_battery
+    # a parallel run that comes back different is an error, not a figure (stand-in rows: nothing is flown)
     calls = []
 
     def run_battery(specs, *a, **k):
-        rows = real(specs[:1], *a, **k) * len(specs)  # the first encounter's row, twice
         calls.append(k.get("workers"))
-        return rows if len(calls) == 1 else [dict(r, index=r["index"] + 1) for r in rows]
+        return [{"index": s.index, "min_sep_m": 2.0 if len(calls) == 1 else 1.9} for s in specs]
 
     monkeypatch.setattr(enc, "run_battery", run_battery)
     res = CliRunner().invoke(app, ["bench", "encounters", "--encounters", "2", "--workers", "2"])
