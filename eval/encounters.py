@@ -114,6 +114,17 @@ class EncounterConfig(_Strict):
     )
     autopilot_substep_s: float = Field(0.02, gt=0, le=0.05, description="autopilot model integration step, s")
     clutter: bool = True
+    camera: bool = Field(
+        False,
+        description="the thesis rig's forward webcam judges each detection (saa_perception.detection_model."
+        "CameraModelConfig: in view, confirmed at its configured rates), and the tracker confirms a young track on a "
+        "camera-confirmed detection (TrackerConfig.camera_confirms). With sensing 'detection_model' only (the full "
+        "LIDAR simulation renders no frames). Off: the confirmation measured on the real LIDAR-camera pair's image "
+        "(saa bench camera) confirms too few real drones to count on yet. Seed 7, the 691 envelope encounters, "
+        "predictive, with an optimistic camera (80 % of intruder detections in view confirmed, 2 % of clutter): "
+        "envelope NMACs 15 -> 11 (17, 211, 292, 535 fixed, none new), LoWC 174 -> 154, return p95 11.85 -> 12.35 s, "
+        "dev p95 7.88 -> 7.93 m",
+    )
     sensing: Literal["detection_model", "lidar"] = Field(
         "detection_model",
         description="detection_model: the VLP-16 detection model's per-scan draws (saa_perception.detection_model); "
@@ -523,12 +534,15 @@ def _make_tracker(cfg: EncounterConfig):
 _DET_CACHE: dict = {}
 
 
-def _detection_model(clutter: bool):
-    from saa_perception.detection_model import DetectionModel, DetectionModelConfig
+def _detection_model(clutter: bool, camera: bool = False):
+    from saa_perception.detection_model import CameraModelConfig, DetectionModel, DetectionModelConfig
 
-    key = bool(clutter)
+    key = (bool(clutter), bool(camera))
     if key not in _DET_CACHE:
-        _DET_CACHE[key] = DetectionModel(DetectionModelConfig() if clutter else DetectionModelConfig(clutter_rate=0.0))
+        over = {} if clutter else {"clutter_rate": 0.0}
+        if camera:
+            over["camera"] = CameraModelConfig()
+        _DET_CACHE[key] = DetectionModel(DetectionModelConfig(**over))
     return _DET_CACHE[key]
 
 
@@ -653,8 +667,9 @@ def run_encounter(
     dt = cfg.dt_s
     mission, ap, act_delay = _start_flight(spec, cfg, g)
     guid = Guidance(mission, g)
-    model = _detection_model(cfg.clutter)
+    model = _detection_model(cfg.clutter, cfg.camera)
     rng = np.random.default_rng(spec.seed)  # same sensing draws for every policy
+    cam_rng = np.random.default_rng([spec.seed, 0xCA])  # the camera's own: LIDAR draws the same with and without
     lidar = _LidarSensing(spec, cfg, rng) if (cfg.sensing == "lidar" and policy != "none") else None
     tracker, tracker_name = _make_tracker(cfg) if lidar is None else (None, cfg.tracker)
     K = len(spec.intruder_m)
@@ -679,7 +694,8 @@ def run_encounter(
             pending.append((t_ns + delay_ns, t_ns, tracks_k))
         elif policy != "none":
             dets = model.simulate(spec.intruder_m[k:k + 1], np.array([t_ns], dtype=np.int64), own[k:k + 1], rng,
-                                  target=spec.target)[0]
+                                  target=spec.target, ownship_yaw_rad=np.array([state.yaw_rad]),
+                                  camera_rng=cam_rng)[0]
             n_det += sum(d.source != "clutter-sim" for d in dets)
             pending.append((t_ns + delay_ns, t_ns, tracker.update(t_ns, dets)))
         while pending and pending[0][0] <= t_ns:

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -58,6 +59,7 @@ from saa_perception.types import Detection
 
 __all__ = [
     "DEFAULT_TARGETS",
+    "CameraModelConfig",
     "DetectionModel",
     "DetectionModelConfig",
     "DetectionModelError",
@@ -117,6 +119,33 @@ DEFAULT_TARGETS: dict[str, TargetSpec] = {
 }
 
 
+class CameraModelConfig(_Strict):
+    """A forward camera that judges each LIDAR detection, as :mod:`saa_perception.camera_confirm` does on real frames:
+    a detection whose true source is inside the field of view and spans enough pixels is camera-confirmed with
+    ``p_confirm_true`` (the intruder) or ``p_confirm_false`` (clutter: the box then holds whatever is behind it).
+
+    The camera looks along the ownship's heading, level (body tilt ignored). Defaults: the thesis rig's 720p webcam
+    (about 70 x 40 deg field of view, 1280 px wide). The default rates are what ``saa bench camera`` measured for
+    :mod:`saa_perception.camera_confirm` at this camera's scale (``--scale 0.4332``; drone silhouettes drawn into the
+    real LIDAR-camera pair's image, 300 trials per range from 4 to 15 m): a dark and a light Phantom 4 confirmed
+    1.6 % and 3.8 % of the time at a 0 s scan-to-frame offset, 0.4 % and 0.7 % at 17 ms (a 30 Hz webcam's worst);
+    boxes where no drone is: 0 of 3600 confirmed at the camera's full scale (1-3 % on simulated frames)."""
+
+    half_hfov_deg: float = Field(35.0, gt=0, lt=90, description="half the horizontal field of view, deg")
+    half_vfov_deg: float = Field(20.0, gt=0, lt=90, description="half the vertical field of view, deg")
+    width_px: int = Field(1280, ge=16, description="image width, px (with half_hfov_deg: the focal length)")
+    min_span_px: float = Field(
+        4.0, gt=0, description="fewest pixels the target's span must cover to be confirmable (camera_confirm's "
+        "min_blob_px)"
+    )
+    p_confirm_true: float = Field(0.02, ge=0, le=1, description="confirmation rate of an intruder detection in view")
+    p_confirm_false: float = Field(0.01, ge=0, le=1, description="confirmation rate of a clutter detection in view")
+
+    @property
+    def focal_px(self) -> float:
+        return 0.5 * self.width_px / math.tan(math.radians(self.half_hfov_deg))
+
+
 class DetectionModelConfig(_Strict):
     """Parameters of :class:`DetectionModel` (defaults: the thesis rig's VLP-16 Puck LITE)."""
 
@@ -131,6 +160,9 @@ class DetectionModelConfig(_Strict):
     clutter_rate: float = Field(0.02, ge=0, description="expected false detections per scan (Poisson)")
     clutter_radius_m: float = Field(8.0, gt=0, description="clutter appears uniformly within this range")
     clutter_sigma_m: float = Field(0.15, gt=0, description="reported position sigma of a clutter detection")
+    camera: CameraModelConfig | None = Field(
+        None, description="a forward camera confirming detections (None: no camera, no detection is confirmed)"
+    )
     mc_samples: int = Field(4000, ge=100, description="Monte-Carlo samples per range in pd()")
     seed: int = 7
     targets: dict[str, TargetSpec] = Field(default_factory=lambda: dict(DEFAULT_TARGETS))
@@ -260,6 +292,8 @@ class DetectionModel:
         rng: np.random.Generator,
         target: str | TargetSpec = "phantom4",
         pd_override: float | None = None,
+        ownship_yaw_rad: np.ndarray | None = None,
+        camera_rng: np.random.Generator | None = None,
     ) -> list[list[Detection]]:
         """Detections per scan (one list per time, clutter included) of a target flying ``truth_positions_world``.
 
@@ -267,6 +301,9 @@ class DetectionModel:
         LIDAR (level, body axes along world axes); t_ns: (T,) strictly increasing scan times (ns).
         pd_override: when given, the geometric detection test is replaced by a Bernoulli(pd_override) draw (the
         noise model and clutter stay), for runs that isolate the tracker from the sensor's blind spots.
+        ownship_yaw_rad: (T,) heading (rad, ENU) the camera looks along; needed with ``config.camera``, which then
+        sets ``camera_confirmed`` on each detection (drawn from ``camera_rng``, default ``rng``: a separate generator
+        leaves the LIDAR draws the same with and without the camera).
         """
         truth = self._check_positions("truth_positions_world", truth_positions_world)
         own = self._check_positions("ownship_positions_world", ownship_positions_world)
@@ -283,6 +320,15 @@ class DetectionModel:
         if pd_override is not None and not 0.0 <= pd_override <= 1.0:
             raise DetectionModelError(f"simulate: pd_override must be in [0, 1], got {pd_override}")
         cfg = self.config
+        yaw = None
+        if cfg.camera is not None:
+            if ownship_yaw_rad is None:
+                raise DetectionModelError("simulate: the camera model needs ownship_yaw_rad (the heading it looks along)")
+            yaw = np.asarray(ownship_yaw_rad, dtype=float).reshape(-1)
+            if yaw.shape[0] != truth.shape[0] or not np.all(np.isfinite(yaw)):
+                raise DetectionModelError(
+                    f"simulate: ownship_yaw_rad must be {truth.shape[0]} finite headings, got shape {yaw.shape}"
+                )
         spec = self.target(target)
         n = truth.shape[0]
         rel = truth - own
@@ -320,7 +366,31 @@ class DetectionModel:
                 )
             for _ in range(int(n_clutter[k])):
                 scan.append(self._clutter(int(t[k]), own[k], rng))
+            if yaw is not None and scan:
+                scan = self._camera_verdicts(scan, rel[k], spec, float(yaw[k]), camera_rng or rng)
             out.append(scan)
+        return out
+
+    def _camera_verdicts(
+        self, scan: list[Detection], rel_true: np.ndarray, spec: TargetSpec, yaw: float, rng: np.random.Generator
+    ) -> list[Detection]:
+        """``scan`` with ``camera_confirmed`` drawn per detection (see :class:`CameraModelConfig`): the intruder's
+        detection is judged where the intruder truly is (``rel_true``, from the LIDAR), clutter where it was put."""
+        cam = self.config.camera
+        out = []
+        for d in scan:
+            real = d.source == "lidar-sim"
+            rel = rel_true if real else d.position_body_m
+            dist = float(np.linalg.norm(rel))
+            az = (math.atan2(rel[1], rel[0]) - yaw + math.pi) % (2.0 * math.pi) - math.pi
+            el = math.atan2(rel[2], math.hypot(rel[0], rel[1]))
+            span_px = cam.focal_px * spec.span_m / max(dist, 1e-6)
+            in_view = abs(az) <= math.radians(cam.half_hfov_deg) and abs(el) <= math.radians(cam.half_vfov_deg)
+            p = cam.p_confirm_true if real else cam.p_confirm_false
+            u = rng.uniform()  # one draw per detection whatever the geometry: the stream does not depend on it
+            if in_view and (span_px >= cam.min_span_px or not real) and u < p:
+                d = replace(d, camera_confirmed=True)
+            out.append(d)
         return out
 
     def _clutter(self, t_ns: int, own: np.ndarray, rng: np.random.Generator) -> Detection:

@@ -11,8 +11,11 @@ structure. One point per ``map_voxel_m`` voxel, within ``map_radius_m`` of the o
 With a camera (``camera=`` a :class:`~saa_perception.camera_confirm.CameraConfirmer`), frames fed through
 :meth:`IntruderPipeline.add_camera_frame` judge each detection once the nearest frame is known (see
 :mod:`saa_perception.camera_confirm`); the verdicts come back, with the updated detections, in ``camera`` of the
-step or frame call that decided them. The tracker gets the detections as the LIDAR made them, so tracking is the
-same with and without a camera.
+step or frame call that decided them. The tracker gets each detection with its verdict when the verdict is known at
+its scan's step (the usual case: a 30 Hz frame within 17 ms of the mid-sweep stamp has arrived by the sweep's end),
+and a later confirming verdict through ``Tracker.camera_confirm``. With ``TrackerConfig.camera_confirms`` (the
+default), a camera-confirmed detection confirms its young track at once; otherwise tracking is the same with and
+without a camera.
 
 Pure: numpy only, no I/O. Used by the demo and the live mode.
 """
@@ -115,11 +118,17 @@ class IntruderPipeline:
             return []
         self.camera.add_frame(frame, T_world_body)
         self._advance(frame.t_ns)
-        return self._decide(final=False)
+        decided = self._decide(final=False)
+        self._late_verdicts(decided)
+        return decided
 
     def flush_camera(self) -> list[tuple[Detection, CameraConfirmation]]:
         """At the end of a recording: judge every pending detection with the frames there are."""
-        return self._decide(final=True) if self.camera is not None else []
+        if self.camera is None:
+            return []
+        decided = self._decide(final=True)
+        self._late_verdicts(decided)
+        return decided
 
     def _advance(self, t_ns: int) -> None:
         self._stream_ns = t_ns if self._stream_ns is None else max(self._stream_ns, int(t_ns))
@@ -143,13 +152,26 @@ class IntruderPipeline:
             smap = self.map.points if self.map.points.shape[0] else None
             dets = self.detector.detect(scan, T_world_lidar, static_map_world=smap, pose_cov=pose_cov)
             self.map.add(self.detector.last.static_world, T_world_lidar[:3, 3])
-        tracks = self.tracker.step(t, dets)
         decided: list[tuple[Detection, CameraConfirmation]] = []
+        to_track = dets
         if self.camera is not None:
             # Detections are stamped mid-sweep: the nearest frame may still come after the sweep's end. (Deciding is
-            # monotone in time, so a queue head that is not yet decidable only delays the ones behind it.)
-            self._pending.extend((self._n_emitted + k, d) for k, d in enumerate(dets))
+            # monotone in time, so a queue head that is not yet decidable only delays the ones behind it.) This
+            # scan's detections decided now reach the tracker with their verdict; earlier scans' go in through
+            # Tracker.camera_confirm first, so the estimates of this step already count them.
+            first = self._n_emitted
+            self._pending.extend((first + k, d) for k, d in enumerate(dets))
             self._advance(scan.t_ns)
             decided = self._decide(final=False)
+            now = {v.index - first: d for d, v in decided if v.index >= first}
+            self._late_verdicts([(d, v) for d, v in decided if v.index < first])
+            to_track = [now.get(k, d) for k, d in enumerate(dets)]
+        tracks = self.tracker.step(t, to_track)
         self._n_emitted += len(dets)
         return PerceptionStep(t, dets, tracks, decided)
+
+    def _late_verdicts(self, decided: list[tuple[Detection, CameraConfirmation]]) -> None:
+        """Camera verdicts on detections the tracker already has: confirmed ones count for their tracks."""
+        for d, v in decided:
+            if v.confirmed:
+                self.tracker.camera_confirm(d)

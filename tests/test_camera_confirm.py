@@ -14,6 +14,7 @@ from saa_perception.camera_confirm import CameraConfirmer, confirm_in_image, gro
 from saa_perception.config import CameraConfirmConfig, PerceptionConfig
 from saa_perception.fusion import CameraIntrinsics, ProjectionError
 from saa_perception.pipeline import IntruderPipeline
+from saa_perception.tracking import TrackerConfig
 from saa_perception.types import Detection
 
 W, H, F = 320, 240, 300.0
@@ -143,10 +144,10 @@ def sim31():
     return fc, plan, list(simulate_flight(fc, plan))
 
 
-def _run(fc, plan, recs, camera: bool):
+def _run(fc, plan, recs, camera: bool, tracker=None):
     intr = CameraIntrinsics.from_rig(fc.rig.camera)
     cc = CameraConfirmer(intr, fc.rig.T_body_cam) if camera else None
-    pipe = IntruderPipeline(T_body_lidar=fc.rig.T_body_lidar, camera=cc)
+    pipe = IntruderPipeline(T_body_lidar=fc.rig.T_body_lidar, camera=cc, tracker=tracker)
     dets, verdicts, tracks = [], [], []
     for r in recs:
         if not isinstance(r, LidarScan | CameraFrame):
@@ -193,10 +194,11 @@ def test_sim_flight_intruder_in_view_is_confirmed_where_it_is(sim31):
     assert true_judged >= 4 and confirmed == true_judged
 
 
-def test_tracking_is_the_same_with_and_without_the_camera(sim31):
+def test_tracking_is_the_same_with_and_without_the_camera_when_it_may_not_confirm(sim31):
     fc, plan, recs = sim31
-    d0, v0, tr0 = _run(fc, plan, recs, camera=False)
-    d1, _, tr1 = _run(fc, plan, recs, camera=True)
+    off = TrackerConfig(camera_confirms=False)
+    d0, v0, tr0 = _run(fc, plan, recs, camera=False, tracker=off)
+    d1, _, tr1 = _run(fc, plan, recs, camera=True, tracker=off)
     assert v0 == [] and len(d0) == len(d1) > 0
     for a, b in zip(d0, d1, strict=True):
         assert a.t_ns == b.t_ns and np.array_equal(a.position_world_m, b.position_world_m)
@@ -204,6 +206,38 @@ def test_tracking_is_the_same_with_and_without_the_camera(sim31):
         assert [(t.track_id, t.status) for t in a] == [(t.track_id, t.status) for t in b]
         for x, y in zip(a, b, strict=True):
             assert np.array_equal(x.position_m, y.position_m)
+    # Without a camera the default (camera_confirms) changes nothing either.
+    _, _, tr2 = _run(fc, plan, recs, camera=False)
+    assert [[(t.track_id, t.status) for t in a] for a in tr2] == [[(t.track_id, t.status) for t in a] for a in tr0]
+
+
+def _intruder_confirmed_scans(fc, plan, tracks):
+    """Indices of the scans with a confirmed track within 2 m of the intruder's truth."""
+    out = []
+    for k, a in enumerate(tracks):
+        for t in a:
+            _, p = plan.intruder_pose_fn(np.array([(t.t_ns - fc.start_time_ns) * 1e-9]))
+            if t.confirmed and np.linalg.norm(t.position_m - p[0]) < 2.0:
+                out.append(k)
+                break
+    return out
+
+
+def test_a_camera_confirmed_detection_confirms_its_track_at_once(sim31):
+    """Seed 31's intruder is detected on about one scan in three at first, so M-of-N (3 of 4) confirms its track
+    only at 3.2 s. The simulator's camera runs at 5 Hz: its verdicts come with their scan or later (through
+    Tracker.camera_confirm), and the first one (at 1.0 s) confirms the intruder's track, which then stays."""
+    fc, plan, recs = sim31
+    m_of_n = TrackerConfig(confirm_m=3, confirm_n=4)
+    _, _, tr0 = _run(fc, plan, recs, camera=True, tracker=m_of_n.model_copy(update={"camera_confirms": False}))
+    _, v1, tr1 = _run(fc, plan, recs, camera=True, tracker=m_of_n)
+    c0 = _intruder_confirmed_scans(fc, plan, tr0)
+    conf = _intruder_confirmed_scans(fc, plan, tr1)
+    assert c0 and len(conf) >= len(c0) + 10 and conf[0] + 10 < c0[0]
+    # not before the first camera-confirmed detection, and within a camera period (0.2 s) of it
+    t_cam = min(d.t_ns for d, v in v1 if v.confirmed)
+    t_trk = max(t.t_ns for t in tr1[conf[0]])
+    assert t_cam <= t_trk <= t_cam + 300_000_000
 
 
 def _rays_hit(plan, T_wc, cam, box, t_s, ring_px):
@@ -308,9 +342,15 @@ def test_track_flight_on_a_bag_with_camera(sim31, tmp_path):
     traj = Trajectory.from_poses(np.array([b.t_ns for b in body]), np.stack([b.T_world_body for b in body]), "truth")
     cfg = PerceptionConfig()
     s0, d0, _ = track_flight(bag, traj, fc.rig.T_body_lidar, perception=cfg)
-    s1, d1, _ = track_flight(bag, traj, fc.rig.T_body_lidar, perception=cfg,
-                             camera=CameraIntrinsics.from_rig(fc.rig.camera), T_body_cam=fc.rig.T_body_cam)
-    assert {k: v for k, v in s1.items() if not k.startswith("camera_")} == s0
+    cam = dict(camera=CameraIntrinsics.from_rig(fc.rig.camera), T_body_cam=fc.rig.T_body_cam)
+    s1, d1, _ = track_flight(bag, traj, fc.rig.T_body_lidar, perception=cfg, **cam)
+    off = TrackerConfig(camera_confirms=False)
+    s2, _, _ = track_flight(bag, traj, fc.rig.T_body_lidar, perception=cfg, tracker=off, **cam)
+    s3, _, _ = track_flight(bag, traj, fc.rig.T_body_lidar, perception=cfg, tracker=off)
+    assert s3 == s0  # the default tracker's camera rule changes nothing without a camera
+    assert {k: v for k, v in s2.items() if not k.startswith("camera_")} == s0
+    # with the camera rule, the track is confirmed no later
+    assert s1["time_to_confirm_s"] <= s0["time_to_confirm_s"]
     assert not any(d.camera_confirmed for d in d0)
     assert s1["camera_frames"] == round(DURATION_S * fc.rig.camera.rate_hz)
     assert s1["camera_confirmed_true"] >= 3 and s1["camera_confirm_rate_true"] == 1.0

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from saa_perception.detection_model import (
+    CameraModelConfig,
     DetectionModel,
     DetectionModelConfig,
     DetectionModelError,
@@ -101,6 +102,60 @@ def test_geometric_detection_needs_a_beam_crossing():
     own = np.zeros((n, 3))
     assert all(len(s) == 1 for s in m.simulate(truth, t, own, np.random.default_rng(0), target="phantom4"))
     assert all(len(s) == 0 for s in m.simulate(truth, t, own, np.random.default_rng(0), target="tello"))
+
+
+def test_camera_confirms_in_view_at_its_rates_and_leaves_the_lidar_draws_alone():
+    cam = CameraModelConfig(p_confirm_true=0.7, p_confirm_false=0.25)
+    n = 3000
+    t = (np.arange(n) * 100_000_000).astype(np.int64)
+    own = np.zeros((n, 3))
+    ang = np.radians(np.linspace(-180.0, 180.0, n, endpoint=False))
+    truth = np.c_[6.0 * np.cos(ang), 6.0 * np.sin(ang), np.zeros(n)]  # all round the ownship, at its height
+    yaw = np.full(n, math.radians(30.0))  # looking 30 deg left of east
+    base = DetectionModelConfig(clutter_rate=0.5)
+    plain = DetectionModel(base).simulate(truth, t, own, np.random.default_rng(3), pd_override=1.0)
+    with_cam = DetectionModel(base.model_copy(update={"camera": cam})).simulate(
+        truth, t, own, np.random.default_rng(3), pd_override=1.0, ownship_yaw_rad=yaw,
+        camera_rng=np.random.default_rng(9),
+    )
+    # the same LIDAR detections, only the camera flag differs
+    assert [[(d.t_ns, d.source, tuple(d.position_world_m)) for d in s] for s in plain] == [
+        [(d.t_ns, d.source, tuple(d.position_world_m)) for d in s] for s in with_cam
+    ]
+    assert not any(d.camera_confirmed for s in plain for d in s)
+
+    def rates(source):
+        inside, outside = [], []
+        for k, s in enumerate(with_cam):
+            for d in s:
+                if d.source != source:
+                    continue
+                rel = truth[k] - own[k] if source == "lidar-sim" else d.position_body_m
+                az = (math.atan2(rel[1], rel[0]) - yaw[k] + math.pi) % (2 * math.pi) - math.pi
+                el = math.atan2(rel[2], math.hypot(rel[0], rel[1]))
+                seen = abs(az) <= math.radians(cam.half_hfov_deg) and abs(el) <= math.radians(cam.half_vfov_deg)
+                (inside if seen else outside).append(d.camera_confirmed)
+        return np.mean(inside), len(inside), outside
+
+    r_true, n_true, out_true = rates("lidar-sim")
+    r_false, n_false, out_false = rates("clutter-sim")
+    assert n_true == pytest.approx(n * 70 / 360, rel=0.02)  # +-35 deg of the 360
+    assert r_true == pytest.approx(0.7, abs=0.04) and not any(out_true)
+    assert n_false > 100 and r_false == pytest.approx(0.25, abs=0.1) and not any(out_false)
+
+
+def test_camera_needs_enough_pixels_and_a_heading():
+    cam = CameraModelConfig(p_confirm_true=1.0, min_span_px=20.0)  # 0.35 m spans 20 px at 16 m (f = 914 px)
+    m = DetectionModel(DetectionModelConfig(clutter_rate=0.0, camera=cam))
+    t = np.array([0, 100_000_000], dtype=np.int64)
+    truth = np.array([[10.0, 0.0, 0.0], [25.0, 0.0, 0.0]])
+    out = m.simulate(truth, t, np.zeros((2, 3)), np.random.default_rng(0), pd_override=1.0,
+                     ownship_yaw_rad=np.zeros(2))
+    assert [d.camera_confirmed for s in out for d in s] == [True, False]
+    with pytest.raises(DetectionModelError, match="the camera model needs ownship_yaw_rad"):
+        m.simulate(truth, t, np.zeros((2, 3)), np.random.default_rng(0))
+    with pytest.raises(DetectionModelError, match="ownship_yaw_rad must be 2 finite headings"):
+        m.simulate(truth, t, np.zeros((2, 3)), np.random.default_rng(0), ownship_yaw_rad=np.array([0.0, np.nan]))
 
 
 def test_bad_input_messages(model):

@@ -188,6 +188,52 @@ def test_confirm_coast_reacquire_delete(kind):
     assert all(e.track_id == 1 for e in tr.step(int(61 * 0.1 * NS), [])) is True
 
 
+@pytest.mark.parametrize("kind", ["factor_graph", "cv_kf"])
+def test_a_camera_confirmed_detection_confirms_a_young_track_at_once(kind):
+    from dataclasses import replace
+
+    v = np.array([0.5, 0.0, 0.0])
+    ts = [0.1 * (k + 1) for k in range(6)]
+    seen = [True, True, False, False, True, False]  # the LIDAR sees it on 3 of 6 scans: 3 of 4 never confirms
+
+    def run(cfg, camera_at=(), late=()):
+        tr = build_tracker(cfg)
+        out = []
+        for k, t in enumerate(ts):
+            d = [det(t, v * t, sigma=0.05)] if seen[k] else []
+            if k in camera_at:
+                d = [replace(x, camera_confirmed=True) for x in d]
+            ests = tr.step(int(round(t * NS)), d)
+            if k in late:  # the verdict on this scan's detection comes after the step
+                assert tr.camera_confirm(replace(d[0], camera_confirmed=True)) == 1
+            out.append([(e.track_id, e.status) for e in ests])
+        return out, tr
+
+    m_of_n = TrackerConfig(kind=kind, confirm_m=3, confirm_n=4)
+    plain, _ = run(m_of_n)
+    assert plain[0] == [(1, "tentative")] and all(st == "tentative" for s in plain for _, st in s)
+    # confirmed on its first detection, when the camera confirms that one
+    now, tr = run(m_of_n, camera_at={0})
+    assert now[0] == [(1, "confirmed")] and now[2:4] == [[(1, "coasting")]] * 2 and now[4] == [(1, "confirmed")]
+    assert tr.tracks[0].t_confirmed_ns == int(round(0.1 * NS))
+    # a late verdict: the step's estimate still says tentative, the next one confirmed
+    late, _ = run(m_of_n, late={0})
+    assert late[0] == [(1, "tentative")] and late[1] == [(1, "confirmed")] and late[4] == [(1, "confirmed")]
+    # a track that updates on a camera-confirmed detection later in its young life
+    mid, _ = run(m_of_n, camera_at={1})
+    assert mid[0] == [(1, "tentative")] and mid[1] == [(1, "confirmed")] and mid[4] == [(1, "confirmed")]
+    # the rule off: the camera flag changes nothing
+    off, _ = run(m_of_n.model_copy(update={"camera_confirms": False}), camera_at={0, 1, 4})
+    assert off == plain
+    # a late verdict on a detection no live tentative track took, or one that does not confirm: nothing happens
+    tr = build_tracker(m_of_n)
+    d0 = det(0.1, [1.0, 2.0, 3.0])
+    tr.step(int(0.1 * NS), [d0])
+    assert tr.camera_confirm(d0) is None  # not camera-confirmed
+    assert tr.camera_confirm(replace(det(0.1, [1.0, 2.0, 3.5]), camera_confirmed=True)) is None  # not taken
+    assert tr.tracks[0].status == "tentative"
+
+
 def test_clutter_never_confirms_and_does_not_steal_the_target():
     rng = np.random.default_rng(0)
     tr = build_tracker(TrackerConfig(kind="factor_graph"))

@@ -76,6 +76,12 @@ class TrackerConfig(BaseModel):
     confirm_n: int = Field(
         4, ge=1, description="N of M-of-N: within its first this many scans (the live app: VLP16_CONFIRM_M_OF_N)"
     )
+    camera_confirms: bool = Field(
+        True,
+        description="a camera-confirmed detection (Detection.camera_confirmed) confirms the young track it updates or "
+        "starts at once, without waiting for M of N (the thesis's LIDAR-camera fusion against LIDAR clutter). "
+        "Detections without a camera verdict never carry the flag, so without a camera nothing changes",
+    )
     max_coast_s: float = Field(1.5, gt=0)
     max_pos_sigma_m: float = Field(3.0, gt=0)
     horizons_s: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0)
@@ -125,7 +131,7 @@ def build_tracker(config: TrackerConfig | None = None) -> Tracker:
     return Tracker(
         factory,
         hypothesiser=MahalanobisGNN(cfg.gate_prob, cfg.max_innovation_m),
-        initiator=MofNInitiator(cfg.confirm_m, cfg.confirm_n),
+        initiator=MofNInitiator(cfg.confirm_m, cfg.confirm_n, cfg.camera_confirms),
         deleter=TrackDeleter(cfg.max_coast_s, cfg.max_pos_sigma_m),
         merger=DuplicateMerger(cfg.merge_prob) if cfg.merge_prob > 0.0 else None,
         horizons_s=cfg.horizons_s,

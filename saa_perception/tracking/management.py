@@ -3,6 +3,7 @@
 * A detection no track claims starts a *tentative* track.
 * Confirmation: a tentative track becomes *confirmed* once it was associated in ``m`` of its first ``n`` scans; one that
   can no longer reach ``m`` is deleted (that is how isolated clutter dies).
+  With ``camera_confirms``, one camera-confirmed detection confirms it at once (LIDAR-camera fusion).
 * A confirmed track that misses a scan is *coasting*: its state is extrapolated and its covariance grows; a detection
   inside the (growing) gate re-acquires it and it is confirmed again.
 * Deletion: a coasting track is deleted when it has gone ``max_coast_s`` without a detection or its position sigma
@@ -38,22 +39,30 @@ class Track:
     t_confirmed_ns: int | None = None
     nis_sum: float = 0.0
     n_updates: int = 0
+    camera_hits: int = 0  # detections the camera confirmed (saa_perception.camera_confirm)
+    det_keys: list = field(default_factory=list)  # keys of the detections taken while tentative (late camera verdicts)
 
 
 class MofNInitiator:
-    """M-of-N confirmation (defaults 3 of 4 scans)."""
+    """M-of-N confirmation (defaults 3 of 4 scans).
 
-    def __init__(self, m: int = 3, n: int = 4) -> None:
+    camera_confirms: a tentative track is also confirmed as soon as one of its detections is camera-confirmed
+    (``Detection.camera_confirmed``, :mod:`saa_perception.camera_confirm`): the LIDAR cluster and a compact blob in
+    the image agree, which is the evidence the M-of-N rule waits several scans for.
+    """
+
+    def __init__(self, m: int = 3, n: int = 4, camera_confirms: bool = False) -> None:
         if not 1 <= m <= n:
             raise ValueError(f"M-of-N needs 1 <= m <= n, got m={m}, n={n}")
         self.m, self.n = m, n
+        self.camera_confirms = bool(camera_confirms)
 
     def review(self, track: Track, t_ns: int) -> bool:
         """Update ``track.status`` after a scan; return False when a tentative track must be dropped."""
         if track.status != "tentative":
             return True
         hits = track.hits[: self.n]
-        if sum(hits) >= self.m:
+        if sum(hits) >= self.m or (self.camera_confirms and track.camera_hits > 0):
             track.status = "confirmed"
             track.t_confirmed_ns = t_ns
             return True

@@ -6,12 +6,16 @@ Per scan ``step(t_ns, detections)``:
 1. check the input (scans strictly increasing in time, detections inside their scan, finite values);
 2. gate and associate detections to live tracks (:class:`.hypothesiser.MahalanobisGNN`);
 3. update associated tracks (recording the NIS); the others miss the scan: a confirmed one is then *coasting*;
-4. confirm or drop tentative tracks (:class:`.management.MofNInitiator`), delete stale ones
+4. confirm or drop tentative tracks (:class:`.management.MofNInitiator`; with its ``camera_confirms``, a
+   camera-confirmed detection confirms the track it updates or starts at once), delete stale ones
    (:class:`.management.TrackDeleter`) and coasting duplicates of updated ones (:class:`.management.DuplicateMerger`,
    when given);
 5. start tentative tracks from unclaimed detections;
 6. return one :class:`saa_perception.types.TrackEstimate` per live track, with predictions at the horizons and
    along the sampled path.
+
+A camera verdict that comes after its scan was stepped (the nearest frame arrived later) goes in through
+:meth:`Tracker.camera_confirm`, which confirms the tentative track that took that detection.
 """
 
 from __future__ import annotations
@@ -93,6 +97,9 @@ class Tracker:
                 tr.n_updates += 1
                 self.last_nis[tr.track_id] = nis
                 tr.t_last_detection_ns = det.t_ns
+                if tr.status == "tentative":
+                    tr.det_keys.append(_det_key(det))
+                tr.camera_hits += bool(det.camera_confirmed)
                 if len(tr.hits) < self.initiator.n:
                     tr.hits.append(True)
                 if tr.status == "coasting":
@@ -110,10 +117,28 @@ class Tracker:
             keep = [tr for tr in keep if tr.track_id not in dup]
         for j, det in enumerate(detections):
             if j not in claimed:
-                keep.append(Track(self._next_id, self.factory(det), det.t_ns, det.t_ns))
+                tr = Track(self._next_id, self.factory(det), det.t_ns, det.t_ns, camera_hits=int(det.camera_confirmed),
+                           det_keys=[_det_key(det)])
+                if det.camera_confirmed:
+                    self.initiator.review(tr, t_ns)  # camera_confirms: confirmed on its first detection
+                keep.append(tr)
                 self._next_id += 1
         self.tracks = keep
         return [self._estimate(tr, t_ns) for tr in self.tracks]
+
+    def camera_confirm(self, det: Detection) -> int | None:
+        """A late camera verdict: ``det`` (a detection already stepped, with ``camera_confirmed``) counts for the
+        track that took it; with the initiator's ``camera_confirms`` a tentative one is confirmed now (its estimates
+        say so from the next step). Returns that track's id, None when no live tentative track took ``det``."""
+        if not det.camera_confirmed:
+            return None
+        key = _det_key(det)
+        for tr in self.tracks:
+            if tr.status == "tentative" and key in tr.det_keys:
+                tr.camera_hits += 1
+                self.initiator.review(tr, self._t_ns)
+                return tr.track_id
+        return None
 
     def _estimate(self, tr: Track, t_ns: int) -> TrackEstimate:
         p, v, a, cov = tr.estimator.estimate(t_ns)
@@ -135,3 +160,8 @@ class Tracker:
             status=tr.status,
             t_last_detection_ns=tr.t_last_detection_ns,
         )
+
+
+def _det_key(det: Detection) -> tuple:
+    """Identity of a detection across ``dataclasses.replace`` (the camera verdict copies it): stamp and position."""
+    return int(det.t_ns), det.position_world_m.tobytes()
