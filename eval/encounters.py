@@ -47,6 +47,7 @@ from hw.errors import ConfigError, ReaderError
 from saa_guidance.config import GuidanceConfig
 from saa_guidance.guidance import Guidance, NavState
 from saa_guidance.spline import CubicSplineTrajectory
+from saa_perception.detection_model import CameraModelConfig
 from saa_perception.tracking.config import VLP16_CONFIRM_M_OF_N
 from saa_perception.types import Detection, PredictedState, TrackEstimate
 
@@ -114,14 +115,14 @@ class EncounterConfig(_Strict):
     )
     autopilot_substep_s: float = Field(0.02, gt=0, le=0.05, description="autopilot model integration step, s")
     clutter: bool = True
-    camera: bool = Field(
-        False,
-        description="the thesis rig's forward webcam judges each detection (saa_perception.detection_model."
-        "CameraModelConfig: in view, confirmed at its configured rates), and the tracker confirms a young track on a "
-        "camera-confirmed detection (TrackerConfig.camera_confirms). With sensing 'detection_model' only (the full "
-        "LIDAR simulation renders no frames). Off: the confirmation measured on the real LIDAR-camera pair's image "
-        "(saa bench camera) confirms too few real drones to count on yet. Seed 7, the 691 envelope encounters, "
-        "predictive, with an optimistic camera (80 % of intruder detections in view confirmed, 2 % of clutter): "
+    camera: CameraModelConfig | None = Field(
+        None,
+        description="the thesis rig's forward webcam judging each detection (saa_perception.detection_model."
+        "CameraModelConfig: in view, confirmed at its rates; {} for the defaults), and the tracker confirming a young "
+        "track on a camera-confirmed detection (TrackerConfig.camera_confirms). With sensing 'detection_model' only "
+        "(the full LIDAR simulation renders no frames). None (no camera) by default: the confirmation measured on the "
+        "real LIDAR-camera pair's image (saa bench camera) confirms too few real drones to count on yet. Seed 7, the "
+        "691 envelope encounters, predictive, with an optimistic camera (p_confirm_true 0.8, p_confirm_false 0.02): "
         "envelope NMACs 15 -> 11 (17, 211, 292, 535 fixed, none new), LoWC 174 -> 154, return p95 11.85 -> 12.35 s, "
         "dev p95 7.88 -> 7.93 m",
     )
@@ -534,15 +535,13 @@ def _make_tracker(cfg: EncounterConfig):
 _DET_CACHE: dict = {}
 
 
-def _detection_model(clutter: bool, camera: bool = False):
-    from saa_perception.detection_model import CameraModelConfig, DetectionModel, DetectionModelConfig
+def _detection_model(clutter: bool, camera: CameraModelConfig | None = None):
+    from saa_perception.detection_model import DetectionModel, DetectionModelConfig
 
-    key = (bool(clutter), bool(camera))
+    key = (bool(clutter), camera)
     if key not in _DET_CACHE:
         over = {} if clutter else {"clutter_rate": 0.0}
-        if camera:
-            over["camera"] = CameraModelConfig()
-        _DET_CACHE[key] = DetectionModel(DetectionModelConfig(**over))
+        _DET_CACHE[key] = DetectionModel(DetectionModelConfig(camera=camera, **over))
     return _DET_CACHE[key]
 
 

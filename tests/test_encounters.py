@@ -316,6 +316,27 @@ def test_the_battery_tracker_confirms_an_intruder_seen_only_on_scattered_scans()
     assert first_confirmed((2, 5)) == (None, None)
 
 
+def test_a_camera_that_confirms_makes_the_battery_act_on_the_first_detection():
+    """The battery's camera model (EncounterConfig.camera): with every intruder detection in view confirmed, the
+    track is confirmed on its first detection and the predictive policy starts avoiding earlier; a camera that
+    confirms nothing flies exactly the no-camera encounter (its draws do not touch the LIDAR's)."""
+    from saa_perception.detection_model import CameraModelConfig
+
+    spec = _head_on(2.0, 2.0, t_cpa=6.0, after=6.0)
+
+    def first_avoiding(cam):
+        r = run_encounter(spec, "predictive", EncounterConfig(camera=cam), keep_series=True)
+        return next(k for k, x in enumerate(r["series"]["reasons"]) if x != "following"), r
+
+    k0, r0 = first_avoiding(None)
+    k1, r1 = first_avoiding(CameraModelConfig(p_confirm_true=1.0, p_confirm_false=0.0))
+    assert k1 + 10 < k0  # 4 m/s closing: 2.1 s against 4.5 s here
+    assert r1["min_sep_h_m"] > max(r0["min_sep_h_m"], 2.0)
+    _, r2 = first_avoiding(CameraModelConfig(p_confirm_true=0.0, p_confirm_false=0.0))
+    np.testing.assert_array_equal(r2["series"]["own_m"], r0["series"]["own_m"])
+    assert r2["n_detections"] == r0["n_detections"]
+
+
 def test_uav_track_csv_round_trip_and_bad_header(tmp_path):
     d = tmp_path / "tracks"
     d.mkdir()
