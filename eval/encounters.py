@@ -121,10 +121,14 @@ class EncounterConfig(_Strict):
         "CameraModelConfig: in view, confirmed at its rates; {} for the defaults), and the tracker confirming a young "
         "track on a camera-confirmed detection (TrackerConfig.camera_confirms). With sensing 'detection_model' only "
         "(the full LIDAR simulation renders no frames). None (no camera) by default: the confirmation measured on the "
-        "real LIDAR-camera pair's image (saa bench camera) confirms too few real drones to count on yet. Seed 7, the "
-        "691 envelope encounters, predictive, with an optimistic camera (p_confirm_true 0.8, p_confirm_false 0.02): "
-        "envelope NMACs 15 -> 11 (17, 211, 292, 535 fixed, none new), LoWC 174 -> 154, return p95 11.85 -> 12.35 s, "
-        "dev p95 7.88 -> 7.93 m",
+        "real LIDAR-camera pair's image (saa bench camera) confirms too few real drones to count on yet (2-4 %). "
+        "Predictive policy, against no camera, by the camera's rate on intruder detections in view (clutter 0.01, "
+        "0.02 at 0.8): seed 7, the 691 envelope encounters (15 NMACs, LoWC 174, return p95 11.85 s, dev p95 7.88 m): "
+        "0.2: 14 NMACs (17 fixed), LoWC 174, return p95 12.15 s; 0.5: 12 (17, 211, 535 fixed, none new), LoWC 164, "
+        "12.05 s, 7.83 m; 0.8: 11 (292 fixed too), LoWC 154, 12.35 s, 7.93 m. Seed 11, all 400 at 0.5: envelope "
+        "NMACs 11 -> 11 (119, 350 new; 23, 196 fixed), LoWC 172 -> 167, return p95 12.0 -> 12.4 s (the field's: "
+        "11.5), dev p95 7.68 -> 7.56 m. Acting on the first detection clears fast head-ons but hands a track with no "
+        "measured velocity to guidance, and the returns grow",
     )
     sensing: Literal["detection_model", "lidar"] = Field(
         "detection_model",
