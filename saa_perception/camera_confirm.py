@@ -46,6 +46,7 @@ from saa_perception.types import Detection
 __all__ = ["CameraConfirmation", "CameraConfirmer", "confirm_in_image", "grown_box"]
 
 _SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+_TENSOR_SIGMA_PX = 1.5  # smoothing of the structure tensor (crop pixels): the direction of a line a few px wide
 _MAX_BOX_PX = 40_000  # larger boxes (a detection a metre away) are judged on a strided subsample of their pixels
 
 
@@ -56,7 +57,8 @@ class CameraConfirmation:
     index: the detection's running number in the pipeline's output (0-based), -1 outside a pipeline.
     frame_t_ns / dt_s: stamp of the frame used and ``t_frame - t_detection`` (s); -1 / NaN when no frame was close.
     box / blob_box: (u0, v0, u1, v1) inclusive pixel boxes (search window, chosen blob), None when absent.
-    blob_px: pixels of the chosen blob (full-resolution count). score: its median Lab contrast, 0 when none.
+    blob_px: pixels of the chosen blob (full-resolution count). score: the median Lab distance of its pixels to its
+    annulus (the verification's contrast), 0 when none.
     reason: "confirmed", "no_frame", "not_in_view", "no_background", "no_compact_blob".
     """
 
@@ -108,19 +110,88 @@ def grown_box(
     return u0, v0, u1, v1
 
 
-def _size_limits_px(
-    det: Detection, T_cam_world: np.ndarray, intr: CameraIntrinsics, cfg: CameraConfirmConfig
-) -> tuple[float, float, float]:
-    """(fewest blob pixels, widest and tallest blob in px) for the detection at its depth.
+@dataclass(frozen=True, slots=True)
+class _Scale:
+    """What the detection's (ungrown) extent spans in the image at its depth (px, full resolution)."""
 
-    Fewest: ``min_blob_fraction`` of the area its (ungrown) extent covers, at least ``min_blob_px``; the camera sees
-    the horizontal extent across and the vertical one up-down, whatever its yaw. Widest / tallest: what
-    ``max_object_m`` spans there, plus 2 px of blur."""
+    width_px: float  # horizontal extent (its diagonal: the camera sees it across whatever its yaw)
+    height_px: float  # vertical extent
+    size_px: float  # the test's length unit: the larger of the two, at least min_drone_size_m
+    need_px: float  # fewest blob pixels: min_blob_fraction of width x height, at least min_blob_px
+    max_w_px: float  # widest and tallest blob: max_object_m at this depth, + 2 px of blur
+    max_h_px: float
+
+
+def _scale(det: Detection, T_cam_world: np.ndarray, intr: CameraIntrinsics, cfg: CameraConfirmConfig) -> _Scale:
     depth = max(float(det.position_world_m @ T_cam_world[2, :3] + T_cam_world[2, 3]), 1e-3)
     e = np.maximum(det.extent_m, 0.1)
-    area = (intr.K[0, 0] * float(np.hypot(e[0], e[1])) / depth) * (intr.K[1, 1] * float(e[2]) / depth)
-    need = max(float(cfg.min_blob_px), cfg.min_blob_fraction * area)
-    return need, intr.K[0, 0] * cfg.max_object_m / depth + 2.0, intr.K[1, 1] * cfg.max_object_m / depth + 2.0
+    w = intr.K[0, 0] * float(np.hypot(e[0], e[1])) / depth
+    h = intr.K[1, 1] * float(e[2]) / depth
+    return _Scale(w, h, max(w, h, intr.K[0, 0] * cfg.min_drone_size_m / depth),
+                  max(float(cfg.min_blob_px), cfg.min_blob_fraction * w * h),
+                  intr.K[0, 0] * cfg.max_object_m / depth + 2.0, intr.K[1, 1] * cfg.max_object_m / depth + 2.0)
+
+
+def _local_contrast(lab: np.ndarray, ref: np.ndarray, rows: np.ndarray, cols: np.ndarray, offset: int) -> np.ndarray:
+    """Per box pixel (``rows`` x ``cols`` of the crop ``lab``, float32): the smallest Lab distance to the pixel of
+    ``ref`` (the crop, median-filtered) ``offset`` away in the 8 compass directions (offsets off the crop are left
+    out, +inf when all are)."""
+    h, w = lab.shape[:2]
+    box = lab[np.ix_(rows, cols)]
+    out = np.full(box.shape[:2], np.inf, np.float32)
+    for dy in (-offset, 0, offset):
+        for dx in (-offset, 0, offset):
+            if dx == 0 and dy == 0:
+                continue
+            r, c = rows + dy, cols + dx
+            ok = ((r >= 0) & (r < h))[:, None] & ((c >= 0) & (c < w))[None, :]
+            d = np.linalg.norm(box - ref[np.ix_(np.clip(r, 0, h - 1), np.clip(c, 0, w - 1))], axis=2)
+            np.minimum(out, np.where(ok, d, np.inf), out=out)
+    return out
+
+
+def _along_structure(lab: np.ndarray, rows: np.ndarray, cols: np.ndarray, offset: int) -> np.ndarray:
+    """Per box pixel: the smaller Lab distance to the two crop pixels ``offset`` away along the local structure
+    direction (perpendicular to the dominant gradient of the structure tensor of lightness): a line or an edge at
+    any angle matches itself there."""
+    L = lab[..., 0]
+    gx = cv2.Sobel(L, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(L, cv2.CV_32F, 0, 1, ksize=3)
+    jxx = cv2.GaussianBlur(gx * gx, (0, 0), _TENSOR_SIGMA_PX)
+    jyy = cv2.GaussianBlur(gy * gy, (0, 0), _TENSOR_SIGMA_PX)
+    jxy = cv2.GaussianBlur(gx * gy, (0, 0), _TENSOR_SIGMA_PX)
+    sub = np.ix_(rows, cols)
+    theta = 0.5 * np.arctan2(2 * jxy[sub], jxx[sub] - jyy[sub]) + np.pi / 2  # along the structure
+    dr = np.rint(offset * np.sin(theta)).astype(np.int64)
+    dc = np.rint(offset * np.cos(theta)).astype(np.int64)
+    h, w = lab.shape[:2]
+    rr, cc = np.broadcast_to(rows[:, None], dr.shape), np.broadcast_to(cols[None, :], dr.shape)
+    box = lab[sub]
+    out = np.full(dr.shape, np.inf, np.float32)
+    for sgn in (-1, 1):
+        r, c = rr + sgn * dr, cc + sgn * dc
+        ok = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+        d = np.linalg.norm(box - lab[np.clip(r, 0, h - 1), np.clip(c, 0, w - 1)], axis=2)
+        np.minimum(out, np.where(ok, d, np.inf), out=out)
+    return out
+
+
+def _elongation(mask: np.ndarray) -> float:
+    """sqrt of the ratio of the principal second moments of a binary mask (1 for a disc, ~w/h for a w x h bar)."""
+    m = cv2.moments(mask, binaryImage=True)
+    half_tr = (m["mu20"] + m["mu02"]) / 2
+    disc = math.sqrt(max(half_tr * half_tr - (m["mu20"] * m["mu02"] - m["mu11"] ** 2), 0.0))
+    return math.sqrt((half_tr + disc) / max(half_tr - disc, 1e-9))
+
+
+def _median(lab8: np.ndarray, k: int) -> np.ndarray:
+    """Median filter of the uint8 crop with a k x k window, the crop's edges mirrored (BORDER_REFLECT_101): a
+    replicated edge line (a dead image border) would otherwise fill half a window and survive the median."""
+    if k < 3:
+        return lab8.astype(np.float32)
+    p = k // 2
+    padded = cv2.copyMakeBorder(lab8, p, p, p, p, cv2.BORDER_REFLECT_101)
+    return cv2.medianBlur(padded, k)[p:-p, p:-p].astype(np.float32)
 
 
 def confirm_in_image(
@@ -151,50 +222,77 @@ def confirm_in_image(
     if box is None:
         return CameraConfirmation(confirmed=False, score=0.0, reason="not_in_view", **base)
     u0, v0, u1, v1 = box
-    bw, bh = u1 - u0 + 1, v1 - v0 + 1
-    ring = max(cfg.ring_min_px, int(math.ceil(cfg.ring_scale * max(bw, bh))))
-    U0, V0 = max(u0 - ring, 0), max(v0 - ring, 0)
-    U1, V1 = min(u1 + ring, intr.width_px - 1), min(v1 + ring, intr.height_px - 1)
+    sc = _scale(det, T_cw, intr, cfg)
+    size = sc.size_px
+    # Crop: the box and a margin wide enough for the local offsets and for the annulus around any blob in it.
+    margin = int(math.ceil(max(cfg.local_offset, cfg.annulus_gap + cfg.annulus_width) * size
+                           + cfg.annulus_median * size / 2)) + 2
+    U0, V0 = max(u0 - margin, 0), max(v0 - margin, 0)
+    U1, V1 = min(u1 + margin, intr.width_px - 1), min(v1 + margin, intr.height_px - 1)
     step = max(1, int(math.ceil(math.sqrt((U1 - U0 + 1) * (V1 - V0 + 1) / _MAX_BOX_PX))))
-    crop = np.asarray(image)[V0 : V1 + 1 : step, U0 : U1 + 1 : step]
+    crop = np.ascontiguousarray(np.asarray(image)[V0 : V1 + 1 : step, U0 : U1 + 1 : step])
     if crop.ndim == 2:
-        crop = cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_GRAY2BGR)
-    lab = cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_BGR2LAB).astype(np.float32)
-    # Box rows/columns inside the (strided) crop.
+        crop = cv2.cvtColor(crop, cv2.COLOR_GRAY2BGR)
+    lab8 = cv2.cvtColor(crop, cv2.COLOR_BGR2LAB)
+    lab = lab8.astype(np.float32)
     rows = np.arange(V0, V1 + 1, step)
     cols = np.arange(U0, U1 + 1, step)
-    in_r = (rows >= v0) & (rows <= v1)
-    in_c = (cols >= u0) & (cols <= u1)
-    inside = in_r[:, None] & in_c[None, :]
-    bg = lab[~inside]
-    if bg.shape[0] * step * step < cfg.min_ring_pixels or not in_r.any() or not in_c.any():
+    in_r = np.nonzero((rows >= v0) & (rows <= v1))[0]
+    in_c = np.nonzero((cols >= u0) & (cols <= u1))[0]
+    outside = lab.shape[0] * lab.shape[1] - in_r.size * in_c.size
+    if outside * step * step < cfg.min_ring_pixels or in_r.size == 0 or in_c.size == 0:
         return CameraConfirmation(confirmed=False, score=0.0, reason="no_background", box=box, **base)
-    pick = np.unique(np.linspace(0, bg.shape[0] - 1, min(cfg.background_samples, bg.shape[0])).astype(np.int64))
-    tree = cKDTree(bg[pick])
-    box_lab = lab[np.ix_(in_r, in_c)]
-    hb, wb = box_lab.shape[:2]
-    dist, _ = tree.query(box_lab.reshape(-1, 3), k=1)
-    dist = dist.reshape(hb, wb)
-    fg = (dist > cfg.contrast_threshold).astype(np.uint8)
+
+    # 1. Candidates: box pixels unlike the image one drone size away in all 8 directions.
+    offset = max(1, int(round(cfg.local_offset * size / step)))
+    compass = _median(lab8, int(round(cfg.candidate_median * size / step)) | 1)
+    local = np.minimum(_local_contrast(lab, compass, in_r, in_c, offset), _along_structure(lab, in_r, in_c, offset))
+    fg = (local > cfg.contrast_threshold).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
-    need_px, max_w, max_h = _size_limits_px(det, T_cw, intr, cfg)
-    best = None
-    for k in range(1, n):  # one iteration per blob (a handful), not per pixel
+    hb, wb = fg.shape
+    # 2. Verification against the blob's own surroundings; the threshold rises with the window's drone-sized
+    # positions (a larger window holds more chances of a distinct compact thing).
+    med = _median(lab8, int(round(cfg.annulus_median * size / step)) | 1)
+    positions = (u1 - u0 + 1) * (v1 - v0 + 1) / max(sc.width_px * sc.height_px, 1.0)
+    thr_v = cfg.contrast_threshold + cfg.window_penalty * max(0.0, math.log2(positions / cfg.window_reference))
+    gap = max(1, int(round(cfg.annulus_gap * size / step)))
+    ann = max(2, int(round(cfg.annulus_width * size / step)))
+    r_box, c_box = int(in_r[0]), int(in_c[0])
+    # Candidates (grown by a pixel) are nobody's background: a drone cut in two by a pole at the offset
+    # distance must not verify one half against the other.
+    cand = np.zeros(lab.shape[:2], bool)
+    cand[r_box : r_box + hb, c_box : c_box + wb] = cv2.dilate(fg, np.ones((3, 3), np.uint8)) > 0
+    order = sorted(range(1, n), key=lambda k: -int(stats[k, 4]))
+    for k in order:  # one iteration per blob (a handful), not per pixel
         x, y, w, h, area = (int(a) for a in stats[k])
-        touches = x == 0 or y == 0 or x + w == wb or y + h == hb
-        if touches or area * step * step < need_px or w * step > max_w or h * step > max_h:
+        if area * step * step < sc.need_px:
+            break  # sorted by area: no smaller blob qualifies
+        if x == 0 or y == 0 or x + w == wb or y + h == hb or w * step > sc.max_w_px or h * step > sc.max_h_px:
             continue
-        if best is None or area > best[4]:
-            best = (x, y, w, h, area, k)
-    if best is None:
-        return CameraConfirmation(confirmed=False, score=0.0, reason="no_compact_blob", box=box, **base)
-    x, y, w, h, area, k = best
-    score = float(np.median(dist[labels == k]))
-    c0, r0 = int(cols[in_c][0]), int(rows[in_r][0])
-    blob_box = (c0 + x * step, r0 + y * step, c0 + (x + w - 1) * step, r0 + (y + h - 1) * step)
-    return CameraConfirmation(
-        confirmed=True, score=score, reason="confirmed", box=box, blob_box=blob_box, blob_px=area * step * step, **base
-    )
+        if h > cfg.max_height_ratio * w:
+            continue
+        blob = labels[y : y + h, x : x + w] == k
+        if _elongation(blob.astype(np.uint8)) > cfg.max_elongation:
+            continue
+        R0, C0 = r_box + y, c_box + x  # the blob's bounding box in crop pixels
+        ya, yb = max(R0 - gap - ann, 0), min(R0 + h + gap + ann, lab.shape[0])
+        xa, xb = max(C0 - gap - ann, 0), min(C0 + w + gap + ann, lab.shape[1])
+        ring = np.ones((yb - ya, xb - xa), bool)
+        ring[max(R0 - gap - ya, 0) : R0 + h + gap - ya, max(C0 - gap - xa, 0) : C0 + w + gap - xa] = False
+        ring &= ~cand[ya:yb, xa:xb]
+        samples = med[ya:yb, xa:xb][ring]
+        if samples.shape[0] * step * step < cfg.min_ring_pixels:
+            continue
+        if samples.shape[0] > cfg.background_samples:
+            samples = samples[np.linspace(0, samples.shape[0] - 1, cfg.background_samples).astype(np.int64)]
+        dist, _ = cKDTree(samples).query(lab[R0 : R0 + h, C0 : C0 + w][blob], k=1)
+        if np.count_nonzero(dist > thr_v) * step * step < sc.need_px:
+            continue
+        c0, r0 = int(cols[C0]), int(rows[R0])
+        blob_box = (c0, r0, c0 + (w - 1) * step, r0 + (h - 1) * step)
+        return CameraConfirmation(confirmed=True, score=float(np.median(dist)), reason="confirmed", box=box,
+                                  blob_box=blob_box, blob_px=area * step * step, **base)
+    return CameraConfirmation(confirmed=False, score=0.0, reason="no_compact_blob", box=box, **base)
 
 
 @dataclass(frozen=True, slots=True)

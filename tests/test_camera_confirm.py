@@ -1,6 +1,7 @@
-"""Camera confirmation of LIDAR detections (saa_perception.camera_confirm): synthetic images with known content, a
-simulated flight with the intruder in the camera's view, boxes on empty sky and ground, frames too far in time, the
-false-confirmation rate on boxes away from the intruder, and bad input."""
+"""Camera confirmation of LIDAR detections (saa_perception.camera_confirm): synthetic images with known content,
+clutter that hid drones from the former ring rule (a pole, a dead image line, a block beyond the drone), thin lines
+and wide windows that must not confirm, a simulated flight with the intruder in the camera's view, boxes on empty sky
+and ground, frames too far in time, the false-confirmation rate on boxes away from the intruder, and bad input."""
 
 from __future__ import annotations
 
@@ -64,7 +65,8 @@ def test_uniform_background_or_object_running_out_of_the_box_is_not_confirmed():
     bar[v - 2 : v + 3] = (60, 60, 60)
     res = confirm_in_image(_det(p), bar, T_WC, INTR)
     assert not res.confirmed and res.reason == "no_compact_blob"
-    # A two-coloured background (checker of 150 and 110 grey) holds no foreground: nearest-sample distance.
+    # A two-coloured background (checker of 150 and 110 grey) holds no drone: each colour is found one drone size
+    # away and around any piece of it.
     yy, xx = np.mgrid[0:H, 0:W]
     checker = np.where(((xx // 7 + yy // 7) % 2)[..., None] == 1, np.uint8(110), _grey())
     assert not confirm_in_image(_det(p), checker.astype(np.uint8), T_WC, INTR).confirmed
@@ -104,6 +106,102 @@ def test_frame_far_in_time_gives_no_decision_and_mono_frames_work():
     assert mono.confirm(_det(p, t_ns=0))[1].confirmed
     assert cc.decidable(450_000_000, 0) and not cc.decidable(600_000_000, 650_000_000)
     assert cc.decidable(600_000_000, 700_000_000)  # the stream has passed t + max offset
+
+
+# ---------------------------------------------------------------------- clutter that hid drones from the former rule
+# The former rule called a box pixel foreground when it was far from every pixel of a ring half the grown box wide:
+# any pixel of the drone's colour in that ring (a pole, a dead image line, a block beyond the drone) hid it.
+def _former_ring_holds(img, box, colour, thr=30.0):
+    """Does the former background ring (half the box's larger side wide) hold a pixel within ``thr`` Lab of
+    ``colour``? The premise of the tests below: the former rule saw nothing there."""
+    import cv2
+
+    u0, v0, u1, v1 = box
+    ring = int(math.ceil(0.5 * max(u1 - u0 + 1, v1 - v0 + 1)))
+    U0, V0, U1, V1 = max(u0 - ring, 0), max(v0 - ring, 0), min(u1 + ring, W - 1), min(v1 + ring, H - 1)
+    lab = cv2.cvtColor(img[V0 : V1 + 1, U0 : U1 + 1], cv2.COLOR_BGR2LAB).astype(float)
+    outside = np.ones(lab.shape[:2], bool)
+    outside[v0 - V0 : v1 - V0 + 1, u0 - U0 : u1 - U0 + 1] = False
+    ref = cv2.cvtColor(np.uint8([[colour]]), cv2.COLOR_BGR2LAB).astype(float)[0, 0]
+    return bool((np.linalg.norm(lab[outside] - ref, axis=1) < thr).any())
+
+
+def test_a_pole_of_the_drones_colour_beside_it_does_not_hide_it():
+    """A dark airframe against a uniform sky with a dark pole of the same colour (2 px, 5 cm at 8 m, the image's
+    full height) 0.3-0.8 m beside it: in the box, in the drone's annulus, at the candidate offset (cutting the drone
+    in two), or beyond. Confirmed every time, the blob on the airframe."""
+    p = np.array([0.5, -0.3, 8.0])
+    box = grown_box(_det(p), T_WC, INTR)
+    for d_m in (0.3, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8):
+        img, (u, v) = _paint(_grey(200), p, 0.2, 0.05, (60, 60, 60))
+        col = int(round(u + d_m * F / p[2]))
+        img[:, col : col + 2] = (60, 60, 60)
+        assert _former_ring_holds(img, box, (60, 60, 60))
+        res = confirm_in_image(_det(p), img, T_WC, INTR)
+        assert res.confirmed, d_m
+        b = res.blob_box
+        assert u - 0.2 * F / p[2] - 1 <= b[0] and b[2] <= u + 0.2 * F / p[2] + 1 and b[2] < col, (d_m, b)
+
+
+def test_the_background_does_not_widen_with_the_motion_allowance():
+    """A block of the drone's colour 1.0-1.3 m beside it lies outside the drone's own surroundings: the verdict is
+    the same for a frame taken with the scan and 50 or 100 ms later (the box grown by 0.4 / 0.8 m per side). The
+    former ring grew with the box and took the block in from 50 ms on."""
+    p = np.array([0.5, -0.3, 8.0])
+    img, (u, v) = _paint(_grey(200), p, 0.2, 0.05, (60, 60, 60))
+    k = F / p[2]
+    img[int(v - 0.3 * k) : int(v + 0.3 * k), int(round(u + 1.0 * k)) : int(round(u + 1.3 * k))] = (60, 60, 60)
+    assert not _former_ring_holds(img, grown_box(_det(p), T_WC, INTR, 0.0), (60, 60, 60))
+    assert _former_ring_holds(img, grown_box(_det(p), T_WC, INTR, 0.05), (60, 60, 60))
+    for dt in (0.0, 0.05, 0.1):
+        res = confirm_in_image(_det(p), img, T_WC, INTR, dt)
+        assert res.confirmed and res.blob_box[2] < u + 0.3 * k, dt
+
+
+def test_a_dead_image_border_does_not_hide_a_dark_drone():
+    """A near-black last row (a dead sensor line; the real pair's 0.png has one) a few pixels below a very dark
+    drone. At the crop's edge the median of the annulus mirrors the image instead of replicating that row (which
+    would fill half a window with it and survive the median)."""
+    p = np.array([0.5, (220 - (H - 1) / 2) * 8.0 / F, 8.0])  # row 220 of 240
+    img, _ = _paint(_grey(150), p, 0.2, 0.05, (20, 20, 20))
+    img[-1] = (8, 8, 8)
+    box = grown_box(_det(p), T_WC, INTR)
+    assert box[3] < H - 1 and _former_ring_holds(img, box, (20, 20, 20), thr=20.0)
+    assert confirm_in_image(_det(p), img, T_WC, INTR).confirmed
+
+
+def test_a_thin_line_at_any_angle_is_not_a_drone():
+    """A light road marking (2 px) across the box on asphalt, at any angle: its pixels find its colour one drone
+    size along it (the structure tensor's direction), or what is left of it is a thin piece (max_elongation). A
+    light airframe on the same asphalt is confirmed."""
+    import cv2
+
+    p = np.array([0.5, -0.3, 8.0])
+    asphalt = _grey(75)
+    u, v = F * p[0] / p[2] + (W - 1) / 2, F * p[1] / p[2] + (H - 1) / 2
+    for deg in range(0, 180, 10):
+        d = 300 * np.array([math.cos(math.radians(deg)), math.sin(math.radians(deg))])
+        img = asphalt.copy()
+        cv2.line(img, tuple(np.round((u, v) - d).astype(int)), tuple(np.round((u, v) + d).astype(int)),
+                 (190, 190, 190), 2)
+        for dt in (0.0, 0.05):
+            assert not confirm_in_image(_det(p), img, T_WC, INTR, dt).confirmed, (deg, dt)
+    light, _ = _paint(asphalt, p, 0.2, 0.05, (190, 190, 190))
+    assert confirm_in_image(_det(p), light, T_WC, INTR).confirmed
+
+
+def test_a_faint_blob_needs_more_contrast_in_a_wider_window():
+    """An airframe 29 Lab units below its background: confirmed in the window of a frame taken with the scan (8
+    drone-sized positions), not in the window grown by 0.1 s of motion (100 positions: the verification threshold
+    rises by window_penalty per doubling beyond window_reference, to 41)."""
+    p = np.array([0.5, -0.3, 8.0])
+    faint, _ = _paint(_grey(150), p, 0.2, 0.05, (120, 120, 120))
+    near = confirm_in_image(_det(p), faint, T_WC, INTR, 0.0)
+    assert near.confirmed and 20 < near.score < 35
+    assert not confirm_in_image(_det(p), faint, T_WC, INTR, 0.1).confirmed
+    # With the penalty off the wide window confirms it: the rise is what rejects it.
+    flat = CameraConfirmConfig(window_penalty=0.0)
+    assert confirm_in_image(_det(p), faint, T_WC, INTR, 0.1, flat).confirmed
 
 
 # ---------------------------------------------------------------------- bad input
