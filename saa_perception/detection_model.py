@@ -127,9 +127,10 @@ class CameraModelConfig(_Strict):
     The camera looks along the ownship's heading, level (body tilt ignored). Defaults: the thesis rig's 720p webcam
     (about 70 x 40 deg field of view, 1280 px wide). The default rates are what ``saa bench camera`` measured for
     :mod:`saa_perception.camera_confirm` at this camera's scale (``--scale 0.4332``; drone silhouettes drawn into the
-    real LIDAR-camera pair's image, 300 trials per range from 4 to 15 m): a dark and a light Phantom 4 confirmed
-    1.6 % and 3.8 % of the time at a 0 s scan-to-frame offset, 0.4 % and 0.7 % at 17 ms (a 30 Hz webcam's worst);
-    boxes where no drone is: 0 of 3600 confirmed at the camera's full scale (1-3 % on simulated frames)."""
+    real LIDAR-camera pair's image, 300 trials per range from 4 to 15 m, seed 0), with the local-background test:
+    a dark and a light Phantom 4 confirmed 78 % and 44 % of the time at a 0 s scan-to-frame offset, 74 % and 42 % at
+    17 ms (a 30 Hz webcam's worst; a light drone against the sky is confirmed only 6-7 % of the time), so 0.6 for a
+    drone of either shade; boxes where no drone is: 1.0 % and 1.5 % confirmed. (The former ring test: 2-4 % true.)"""
 
     half_hfov_deg: float = Field(35.0, gt=0, lt=90, description="half the horizontal field of view, deg")
     half_vfov_deg: float = Field(20.0, gt=0, lt=90, description="half the vertical field of view, deg")
@@ -138,8 +139,8 @@ class CameraModelConfig(_Strict):
         4.0, gt=0, description="fewest pixels the target's span must cover to be confirmable (camera_confirm's "
         "min_blob_px)"
     )
-    p_confirm_true: float = Field(0.02, ge=0, le=1, description="confirmation rate of an intruder detection in view")
-    p_confirm_false: float = Field(0.01, ge=0, le=1, description="confirmation rate of a clutter detection in view")
+    p_confirm_true: float = Field(0.6, ge=0, le=1, description="confirmation rate of an intruder detection in view")
+    p_confirm_false: float = Field(0.012, ge=0, le=1, description="confirmation rate of a clutter detection in view")
 
     @property
     def focal_px(self) -> float:
