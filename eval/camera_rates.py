@@ -227,8 +227,10 @@ def trim_dead_border(
     grey level is below ``dark_level`` and the line inside it is brighter than twice that. Returns the trimmed image,
     the intrinsics of the trimmed image (principal point shifted by what went from the top and left) and the lines
     stripped per side. The real pair's ``0.png`` has a black last row and last column (mean grey 10 and 8, the lines
-    inside 71 and 106): inside a box's background ring they would be a dark background sample, and no dark drone
-    near the bottom or right edge could differ from it."""
+    inside 71 and 106). The former confirmation test took them as a dark background sample in its ring, and no
+    dark drone near the bottom or right edge could differ from it; the present one drops thin lines from its
+    background (measured on 0.png at fx 914: the same rates within sampling noise, trimmed or not), so trimming
+    keeps the measurement about the scene rather than about one sensor's border."""
     intr.check_image(image, "trim_dead_border")
     g = np.asarray(image, np.float32)
     g = g.mean(axis=2) if g.ndim == 3 else g

@@ -1,5 +1,5 @@
 """Camera confirmation of LIDAR detections: does the camera frame nearest in time show a compact object, distinct
-from its local background, inside the detection's projected box?
+from its own surroundings, inside the detection's projected box?
 
 Per detection (world frame; camera pose ``T_world_cam`` at the frame's time, from the localizer):
 
@@ -9,19 +9,56 @@ Per detection (world frame; camera pose ``T_world_cam`` at the frame's time, fro
    detection's covariance; its 8 corners are projected with the calibrated pinhole (``cv2.projectPoints``, the same
    model as :mod:`saa_perception.fusion`) and the pixel box around them is the search window. A box with a corner
    behind the camera, beyond the lens's calibrated field or wholly outside the image is not judged;
-3. background model: the pixels of a ring around the box (``ring_scale`` of the box size wide), as CIELAB colours;
-   the ring is the object's *local* background, so a drone against sky, facade or ground is judged against that;
-4. foreground: box pixels farther than ``contrast_threshold`` (Lab units) from *every* background sample. Nearest-
-   sample distance (not distance to a mean) keeps a two-coloured background (a checker, a roof edge against sky)
-   from being called foreground;
-5. the object must be compact and wholly inside the box: an 8-connected foreground blob of at least
-   ``max(min_blob_px, min_blob_fraction * the detection's projected area)`` pixels that does not touch the box's
-   edge. Something that runs out of the box (a pole, a facade edge, a tree crown bigger than a drone) is not a
-   drone-sized object and does not confirm.
+3. length unit ``s`` (px): what the detection's *ungrown* extent spans at its depth (the larger of its diagonal
+   width and its height), at least ``min_drone_size_m``. Every local scale below is a multiple of ``s``, so none
+   grows with the motion allowance;
+4. candidates (a local background): a box pixel is a candidate when its CIELAB colour is farther than
+   ``contrast_threshold`` from each of 8 pixels ``local_offset * s`` away in the compass directions (taken from the
+   crop median-filtered over ``candidate_median * s``) and from the 2 pixels that far along the local structure
+   direction (structure tensor of lightness, unfiltered). One drone size away is outside the drone from any of its
+   pixels; a pole, an edge or a road line at any angle finds its own colour along itself and drops out, and so
+   does texture that repeats within a drone size;
+5. the object must be compact, drone-shaped and wholly inside the box: an 8-connected blob of candidates that does
+   not touch the box's edge, of at least ``max(min_blob_px, min_blob_fraction * width x height)`` pixels, not wider
+   or taller than ``max_object_m``, not taller than ``max_height_ratio`` times its width, and not elongated beyond
+   ``max_elongation`` (principal second moments: a cut piece of a line or pole is not a drone);
+6. verification against the blob's own surroundings: an annulus ``annulus_gap * s`` to ``(annulus_gap +
+   annulus_width) * s`` outside the blob's box, median-filtered over ``annulus_median * s`` (a pole, a wire or a
+   dead image line passing the drone goes; the crop's edges are mirrored, not replicated), candidates excluded
+   (a drone cut in two does not verify one half against the other). At least the blob's minimum size of its
+   pixels must be farther than the verification threshold from *every* annulus sample (nearest-sample distance,
+   ``cKDTree``): ``contrast_threshold + window_penalty * log2(positions / window_reference)`` when the window
+   holds more than ``window_reference`` drone-sized positions (grown box area / extent area), else
+   ``contrast_threshold``. A larger window holds more chances of some distinct compact thing (a distant tree crown,
+   a traffic light), so it needs more contrast.
 
-The score is the median Lab distance of the chosen blob's pixels to the background (0 when no blob qualifies; NaN
-when no frame judged the detection). The test uses no colour prior: it works on a grey or dark drone as on the
-simulator's red one, and on mono images (Lab of grey = lightness only).
+The largest blob that passes confirms; its score is the median Lab distance of its pixels to the annulus (0 when
+none passes; NaN when no frame judged the detection). The test uses no colour prior: it works on a grey or dark
+drone as on the simulator's red one, and on mono images (Lab of grey = lightness only).
+
+The former test took the background from a ring half the *grown* box wide around it and called a pixel foreground
+when it was far from every ring pixel. On a real street almost every such ring (metres wide) held a pixel of the
+drone's colour (a pole, a traffic light, a road marking, a dead image line), and it widened with the time offset.
+
+Measured (``saa bench camera``: the real LIDAR-camera pair's street image, a Phantom 4 silhouette drawn in, 300
+boxes per range 4, 6, 8, 10, 12, 15 m, seed 0; false = the same boxes on the unaltered image; rates over all
+ranges, former -> this test):
+
+=========================  ==========  ==============  ==============  ==============
+camera, scan-to-frame dt   false       true dark grey  true light      ms / judgement
+=========================  ==========  ==============  ==============  ==============
+fx 2110 (1920 px), 0       0 -> 1.3 %  2.6 -> 79 %     8.1 -> 44 %     7-20 -> 8-14
+fx 2110 (1920 px), 17 ms   0 -> 2.9 %  1.1 -> 82 %     1.9 -> 45 %
+fx 914 (720p), 0           0 -> 1.0 %  1.5 -> 78 %     2.9 -> 44 %     6-18 -> 5-12
+fx 914 (720p), 17 ms       0 -> 1.5 %  0.3 -> 74 %     0.4 -> 42 %
+=========================  ==========  ==============  ==============  ==============
+
+What it does not see: a light drone against the sky (about 15 Lab units from it: no colour test can; about a
+quarter of the placements, so the light rate above the horizon is 4-9 %), or in front of a band of facades with the
+sky within one drone size, or over white road markings and the white car (below the horizon 82-84 %). Most false
+boxes are a few real compact things near the vanishing point, each counted in many boxes: the car's shadow and body,
+a tree crown, traffic lights. The simulated-city false rate (tests/test_camera_confirm.py, 10 seeds x 20 frames x 20
+boxes, dt 0-0.09 s) went from 1.5 % (58/3797) to 0.3 % (12/3797).
 
 Frames arrive with their camera pose; a detection is decided once the nearest frame cannot change any more (a frame
 at or after its stamp has arrived, or the stream has moved ``max_time_offset_s`` past it). Pure: numpy, scipy and

@@ -181,10 +181,11 @@ class CameraConfirmConfig(_Strict):
     projected into the camera frame nearest in time; a compact blob, unlike the image one drone size away and unlike
     its own surroundings, must lie wholly inside it.
 
-    Sizes marked "x size" are in units of what the detection's (ungrown) extent spans in the image at its depth
-    (the larger of its diagonal width and its height, px). Figures quoted: ``saa bench camera`` (real street image,
-    Phantom 4 drawn in, 300 boxes per range 4-15 m, seed 0) and the simulated-city false rate of
-    tests/test_camera_confirm.py; the module docstring has the tables."""
+    Sizes marked "x size" are in units of what the detection's (ungrown) extent spans in the image at its depth (the
+    larger of its diagonal width and its height, at least min_drone_size_m). Figures quoted come from ``saa bench
+    camera`` on the real street image (a Phantom 4 drawn in, dark and light grey, 4-15 m, dt 0 and 17 ms; screening
+    runs of 40-60 boxes per range, mostly at the 720p webcam's scale) and from the simulated-city false rate of
+    tests/test_camera_confirm.py; the module docstring has the final table."""
 
     max_time_offset_s: float = Field(
         0.1,
@@ -205,36 +206,37 @@ class CameraConfirmConfig(_Strict):
     contrast_threshold: float = Field(
         20.0,
         gt=0,
-        description="CIELAB distance (OpenCV 8-bit scale, about 1 unit per Delta E in lightness) above which a box"
-        " pixel differs from a background colour, in both the candidate and the verification test. A dark grey"
-        " drone (40) over asphalt (70-80) stands about 34 above it: 30 (the former value) lost most of those, 25"
-        " kept 60 % of what 20 keeps; 15 confirmed no more drones and more false boxes",
+        description="CIELAB distance (OpenCV 8-bit scale, about 1 unit per Delta E in lightness) above which a pixel"
+        " differs from a background colour, in the candidate and the verification test. A dark grey drone (40) over"
+        " asphalt (70-80) stands about 34 above it, nearer to its darkest pixels: the contrast alone (drawn image"
+        " against the same image without the drone) passes 98 % of the dark drones at 20, 69 % at 30 (the former"
+        " value). 25 in the verification confirmed a fifth fewer than 20; 15 in the candidate test fewer drones and"
+        " more false boxes",
     )
     min_drone_size_m: float = Field(
         0.5,
         gt=0,
-        description="the test's length unit (\"x size\") is at least this (m) at the detection's depth: a few LIDAR"
-        " points under-state a drone's size (a 0.28 m extent on the simulator's 0.5 m-diagonal intruder), and a"
-        " drone larger than the candidate offset matches its own pixels and is cut into pieces. 0.5 m = a"
-        " Phantom 4's diagonal box (0.35 x 0.35 m)",
+        description="the length unit (x size) is at least this (m) at the detection's depth: a few LIDAR points"
+        " under-state a drone's size (a 0.28 m extent on the simulator's 0.5 m-diagonal intruder), and a drone larger"
+        " than the candidate offset matches its own pixels and is cut into pieces. 0.5 m = a Phantom 4's diagonal"
+        " box (0.35 x 0.35 m)",
     )
     local_offset: float = Field(
         1.0,
         gt=0,
         le=3,
-        description="candidate test: a box pixel is a candidate when it is farther than contrast_threshold from"
-        " each of the 8 pixels this far away (x size) in the compass directions. 1 x size reaches past the drone from"
-        " any of its pixels; poles, edges and lines along a compass direction match themselves there and drop out;"
-        " 0.75 changed nothing measurable",
+        description="candidate test: a box pixel is a candidate when it is farther than contrast_threshold from the"
+        " 8 pixels this far away (x size) in the compass directions and the 2 along its local structure direction."
+        " 1 x size reaches past the drone from any of its pixels; 0.75 moved the rates by about 1 %",
     )
     candidate_median: float = Field(
         0.15,
         ge=0,
         le=1,
-        description="candidate test: the 8 compass pixels are taken from the crop median-filtered over this window"
-        " (x size), so that a pole or a dead image line exactly one offset away does not cut the drone in pieces"
-        " (lines in the box still match themselves along their own direction, taken unfiltered). 0.15 confirmed 2-5 %"
-        " more dark drones than 0 at the same false rate; 0.3 added false boxes",
+        description="candidate test: the 8 compass pixels come from the crop median-filtered over this window (x"
+        " size), so that a pole or a dead image line exactly one offset away does not cut the drone in pieces (a"
+        " line in the box still finds itself along its own direction, unfiltered). 0.15 confirmed 2 % more dark"
+        " drones than 0 at the same false rate; 0.3 raised the false rate by a third",
     )
     annulus_gap: float = Field(
         0.1, ge=0, le=1, description="verification: the annulus starts this far (x size) outside the blob's box (blur)"
@@ -243,17 +245,17 @@ class CameraConfirmConfig(_Strict):
         1.0,
         gt=0,
         le=3,
-        description="verification: annulus width (x size) around the blob's box, the blob's own background. It no"
-        " longer grows with the motion allowance (the former ring was half the grown box: at dt 17 ms the true rate"
-        " halved). 0.75 confirmed 3-4 % more drones and twice the false boxes",
+        description="verification: annulus width (x size) around the blob's box, the blob's own background. It does"
+        " not grow with the motion allowance (the former ring, half the grown box, halved the true rate at dt 17"
+        " ms). 0.75 confirmed up to 4 % more light drones with 1.1-1.5 x the false boxes",
     )
     annulus_median: float = Field(
         0.3,
         ge=0,
         le=1,
         description="verification: the annulus is median-filtered over this window (x size) first, so that a pole, a"
-        " wire, a lamp arm or a dead image line passing the drone does not cancel it; 0.5 confirmed 5-10 % more"
-        " dark drones and 2-3 x the false boxes (texture extremes go too)",
+        " wire, a lamp arm or a dead image line passing the drone does not hide it; 0.5 confirmed 8 % more dark"
+        " drones with 4 x the false boxes (texture extremes go too)",
     )
     background_samples: int = Field(
         2048, ge=16, description="annulus pixels (evenly strided) kept as the verification's background colours"
@@ -265,18 +267,19 @@ class CameraConfirmConfig(_Strict):
         8.0,
         ge=0,
         description="verification threshold rise (Lab units) per doubling of the window's drone-sized positions"
-        " (grown box area / extent area) above window_reference: a larger window holds more chances of a distinct"
-        " compact object (a distant tree, a traffic light). Without it the simulated-city false rate was 5-9 %, all"
-        " from the 5 Hz camera's dt 0.05-0.09 s windows (40-130 positions); with 8 it is 0 % there while the real"
-        " street's 8-25-position windows (dt 0-17 ms) lose under 1 % of their true confirmations",
+        " (grown box area / extent area) beyond window_reference: a larger window holds more chances of a distinct"
+        " compact object (a distant tree crown, a traffic light). Without it the simulated-city false rate was 4-5 %"
+        " of 114 boxes, nearly all in the 5 Hz camera's dt 0.05-0.09 s windows (70-240 positions); with 8 it is 0-1 %."
+        " 16 took the real street's full-resolution false rate at 17 ms from 2.5 to 1.7 % and lost a quarter of its"
+        " dark drones there",
     )
     window_reference: float = Field(
         12.0,
         gt=0,
         description="window positions up to which the verification threshold is contrast_threshold: a frame taken"
-        " with the scan has 5-14 (the detection's 2-sigma growth), one 17 ms later 10-25. 12 rather than 16 took the"
-        " real street's false rate at 17 ms from 3.1 to 2.5 % (full resolution) for 4 % of its dark drones; 8 lost"
-        " a fifth of them",
+        " with the scan has 5-14 on the real street (the detection's 2-sigma growth), one 17 ms later 10-25. 12"
+        " rather than 16 took the full-resolution false rate at 17 ms from 3.4 to 2.9 % and its dark drones from 86"
+        " to 82 % (300 boxes per range); 8 lost a fifth of them",
     )
     min_blob_px: int = Field(
         4, ge=1, description="fewest foreground pixels of the blob (a Phantom at 15 m is about 10 x 3 px at 640 px)"
@@ -287,21 +290,23 @@ class CameraConfirmConfig(_Strict):
         le=1,
         description="the blob, and its pixels unlike the annulus, must hold this fraction of the pixel area the"
         " detection's extent projects to (diagonal width x height); min_blob_px is the floor. A side-on Phantom 4"
-        " covers 25-28 % of it, less of it stands out against asphalt: 0.25 (the former value) lost a third of the"
-        " drones that 0.1 keeps, 0.15 a sixth",
+        " covers 25-28 % of it and less of it stands out against asphalt: with the contrast alone 0.25 (the former"
+        " value) passed 69 % of the dark drones, 0.10 94 %. 0.15 confirmed 10-16 % fewer dark drones than 0.10",
     )
     max_elongation: float = Field(
         6.0,
         ge=1,
-        description="largest sqrt of the ratio of the blob's principal second moments: a Phantom 4 silhouette is"
-        " 1.2-1.8, a side-on 0.30 x 0.083 m Mavic body 3.6; a lane line, a pole or a roof edge cut into a piece is"
-        " 10 and more (4 halved the false boxes on the real street but rejects a 0.4 x 0.1 m airframe)",
+        description="largest sqrt of the ratio of the blob's principal second moments: a drawn Phantom 4 is 1.2-1.8, a"
+        " side-on 0.30 x 0.083 m Mavic body 3.6, the simulator's 0.35 x 0.09 m intruder seen along its diagonal 5.0;"
+        " a cut piece of a road line or a pole is 10 and more. 4 cut the real street's false boxes to a third but"
+        " rejects flat airframes",
     )
     max_height_ratio: float = Field(
         1.5,
         gt=0,
         description="largest blob height / width: a multirotor is wider than tall side-on and about square from"
-        " below; a traffic-light head, a lamp post's top or a tree trunk is taller",
+        " below; a traffic-light head, a lamp post's top or a tree trunk is taller. Before the window penalty it"
+        " halved the simulated-city false boxes (9.6 -> 4.4 %)",
     )
     max_object_m: float = Field(
         1.0,
