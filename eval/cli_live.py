@@ -66,6 +66,11 @@ def _print_report(con, rep) -> None:
         f", interval p99 {np.percentile(iv, 99) * 1e3:.0f} ms" if iv.size else ""))
     for t, e in rep.events:
         con.print(f"  {t * 1e-9:.3f} s  {e}")
+    if rep.camera_counts or any(rep.camera_frames_skipped.values()):
+        c, k = rep.camera_counts, rep.camera_frames_skipped
+        con.print(f"camera confirmation: {c.get('frames', 0)} frames used ({c.get('frame_errors', 0)} refused; "
+                  f"skipped: {k['size']} wrong size, {k['no_pose']} before navigation, {k['backlog']} backlog), "
+                  f"{c.get('confirmed', 0)} of {c.get('judged', 0)} detections confirmed")
     if rep.run_dir is not None:
         con.print(f"recorded: {rep.run_dir}")
 

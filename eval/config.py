@@ -50,7 +50,8 @@ class RecordConfig(_Strict):
 
 
 class PipelineConfig(_Strict):
-    """Which live pipeline parts run. nav_mode: the localizer mode. perception: detector + tracker on every scan."""
+    """Which live pipeline parts run. nav_mode: the localizer mode. perception: the perception chain (detector,
+    delayed static map, tracker; saa_perception.pipeline) on every scan."""
 
     nav_mode: Literal["fused", "lidar_only"] = "fused"
     perception: bool = True
@@ -61,6 +62,15 @@ class PipelineConfig(_Strict):
     imu_output_hz: float = Field(50.0, gt=0.0, description="IMU-rate states sent back by the localizer")
     max_nav_backlog: int = Field(2, ge=1, description="scans waiting in the localizer before new ones are skipped")
     max_perception_backlog: int = Field(1, ge=1, description="scans waiting in perception before new ones are skipped")
+    camera_confirm: bool = Field(
+        True,
+        description="with a camera (live.camera) and perception on, camera frames go to the perception worker, which "
+        "judges each detection against the nearest one (saa_perception.camera_confirm); a confirmed detection "
+        "confirms its young track at once (tracker.camera_confirms). Frames must be of rig.camera's calibrated size",
+    )
+    max_camera_backlog: int = Field(
+        8, ge=1, description="camera frames waiting in perception before new ones are skipped"
+    )
 
 
 class LiveConfig(_Strict):

@@ -1,4 +1,5 @@
-"""The live companion-computer app: sensors -> localizer -> perception -> tracker -> guidance -> supervisor -> MAVLink.
+"""The live companion-computer app: sensors -> localizer -> perception (+ camera confirmation) -> tracker -> guidance ->
+supervisor -> MAVLink.
 
 Processes and clock. Everything is stamped on one clock, ``time.monotonic_ns`` (system-wide, so the worker
 processes share it); the sensors' own clocks are mapped onto it by the drivers (``hw.lidar_udp.MinOffsetClock``).
@@ -15,6 +16,13 @@ reached the loop: perception's (detector + tracker), or the localizer's when per
 the newest navigation state carried to the scan's end at its velocity (``_pose_at``), so it never waits for the
 localizer to finish that scan, and its result triggers a setpoint at once. ``LiveReport`` keeps the latencies, the
 part after the worker's result, and the loop's busy time per iteration (wall and CPU); ``saa bench live`` prints them.
+
+Camera. With ``live.camera`` and ``live.pipeline.camera_confirm`` (the default), the loop passes every camera frame
+of ``rig.camera``'s calibrated size, with the body pose carried to its stamp, to the perception worker, which runs
+the same chain as the offline ``track_flight`` (:class:`PerceptionWork`: detector, delayed static map, tracker, and
+the camera confirmation of each detection against its nearest frame). Frames of another size, before the first
+navigation state or beyond ``max_camera_backlog`` waiting are counted and skipped (``LiveReport``). A 720p frame
+costs the queue's feeder thread about 4.5 ms to pickle, about 2 % of the loop at the camera's default 5 Hz.
 
 Ordering for the localizer. A scan is stamped with its first point but complete only at its end; the localizer
 processes a scan when the IMU passes its end. Scans are passed on when complete and IMU samples are held back while
@@ -128,28 +136,32 @@ def _worker_main(kind: str, cfg_json: str, inq, outq, parent_pid: int) -> None:
                                time.process_time_ns() - cpu0))
         elif kind == "perception":
             from hw.lidar_udp import make_decoder, scan_from_packets
-            from saa_perception.detection import IntruderDetector
-            from saa_perception.tracking.config import build_tracker
 
             decoder = make_decoder(cfg.live.lidar)
-            det = IntruderDetector(cfg.perception, cfg.nav.body_from_lidar())
-            trk = build_tracker(cfg.tracker)
+            work = PerceptionWork(cfg)
             outq.send(("ready", kind))
             for item in _work_items(inq, parent_pid):
+                if item[0] == "frame":  # a camera frame and the body pose at its stamp
+                    try:
+                        work.frame(item[1], item[2])
+                    except SaaError as err:
+                        if work.camera_counts["frame_errors"] == 1:  # the first one is reported, the rest counted
+                            outq.send(("warn", kind, f"camera frames not used: {type(err).__name__}: {err}"))
+                    continue
                 (packets, offset_ns), T_world_lidar, pose_cov, arrival_ns = item
                 t_start, cpu0 = time.monotonic_ns(), time.process_time_ns()
                 scan = scan_from_packets(decoder, packets, offset_ns)
                 try:
                     if scan is None:
                         raise LiveError("a rotation without any LIDAR return")
-                    dets = det.detect(scan, T_world_lidar, None, pose_cov)
-                    tracks = trk.step(scan.t_end_ns, dets)
+                    tracks, n_det = work.scan(scan, T_world_lidar, pose_cov)
                 except SaaError as err:
                     outq.send(("warn", kind, f"{type(err).__name__}: {err}"))
-                    outq.send(("tracks", None, None, None, 0, time.monotonic_ns(), t_start, 0))  # frees its slot
+                    outq.send(("tracks", None, None, None, 0, time.monotonic_ns(), t_start, 0,
+                               dict(work.camera_counts)))  # frees its slot
                     continue
-                outq.send(("tracks", scan.t_end_ns, arrival_ns, tracks, len(dets), time.monotonic_ns(), t_start,
-                           time.process_time_ns() - cpu0))
+                outq.send(("tracks", scan.t_end_ns, arrival_ns, tracks, n_det, time.monotonic_ns(), t_start,
+                           time.process_time_ns() - cpu0, dict(work.camera_counts)))
         else:
             raise LiveError(f"unknown worker kind {kind!r}")
     except BaseException as err:  # the parent must learn why its worker died
@@ -159,6 +171,52 @@ def _worker_main(kind: str, cfg_json: str, inq, outq, parent_pid: int) -> None:
             outq.send(("error", kind, f"{type(err).__name__}: {err}", traceback.format_exc()))
         except (OSError, ValueError):
             pass  # the parent is gone: nobody to tell
+
+
+class PerceptionWork:
+    """What the perception worker does with decoded records: the perception chain
+    (:class:`saa_perception.pipeline.IntruderPipeline`: detector, delayed static map, tracker, the same chain as the
+    offline ``track_flight``), with camera confirmation when ``live.camera`` is set and
+    ``live.pipeline.camera_confirm`` is on: frames (with the body pose at their stamp) judge the detections, and a
+    camera-confirmed detection confirms its young track at once (``TrackerConfig.camera_confirms``).
+
+    ``camera_counts``: frames used, frames refused (``frame_errors``: wrong size, out of order), detections judged,
+    detections confirmed; sent back with every scan's result."""
+
+    def __init__(self, cfg: SaaConfig) -> None:
+        from saa_perception.camera_confirm import CameraConfirmer
+        from saa_perception.fusion import CameraIntrinsics
+        from saa_perception.pipeline import IntruderPipeline
+
+        confirmer = None
+        if cfg.live.camera is not None and cfg.live.pipeline.camera_confirm:
+            confirmer = CameraConfirmer(CameraIntrinsics.from_rig(cfg.rig.camera), cfg.rig.T_body_cam,
+                                        cfg.perception.camera_confirm, cfg.perception.fusion)
+        self.pipe = IntruderPipeline(cfg.perception, cfg.tracker, T_body_lidar=cfg.nav.body_from_lidar(),
+                                     camera=confirmer)
+        self.camera_counts = {"frames": 0, "frame_errors": 0, "judged": 0, "confirmed": 0}
+
+    def _count(self, decided) -> None:
+        self.camera_counts["judged"] += len(decided)
+        self.camera_counts["confirmed"] += sum(1 for _, v in decided if v.confirmed)
+
+    def frame(self, frame, T_world_body: np.ndarray) -> None:
+        """One camera frame; raises :class:`hw.errors.SaaError` (counted in ``frame_errors``) if it cannot be used."""
+        if self.pipe.camera is None:
+            return
+        try:
+            decided = self.pipe.add_camera_frame(frame, T_world_body)
+        except SaaError:
+            self.camera_counts["frame_errors"] += 1
+            raise
+        self.camera_counts["frames"] += 1
+        self._count(decided)
+
+    def scan(self, scan, T_world_lidar: np.ndarray, pose_cov) -> tuple[list, int]:
+        """One LIDAR scan (the lidar's pose at it, the position covariance): the tracks and the detection count."""
+        step = self.pipe.step(scan, T_world_lidar, pose_cov)
+        self._count(step.camera)
+        return step.tracks, len(step.detections)
 
 
 class _Worker:
@@ -240,6 +298,11 @@ class LiveReport:
     worker_warnings: int = 0
     perception_skipped_scans: int = 0
     perception_dropped: int = 0
+    # camera confirmation: the perception worker's counts (frames used / refused, detections judged / confirmed),
+    # and the frames the loop did not pass on (size: not the calibrated camera's; no_pose: before navigation;
+    # backlog: the worker behind)
+    camera_counts: dict = field(default_factory=dict)
+    camera_frames_skipped: dict = field(default_factory=lambda: {"size": 0, "no_pose": 0, "backlog": 0})
     parts: list[str] = field(default_factory=list)
     counters: dict = field(default_factory=dict)
     run_dir: Path | None = None
@@ -422,6 +485,9 @@ class LiveApp:
         self._perc_in_flight = 0
         self._imu_to_nav = False
         self._imu_fed_ns: int | None = None
+        pl = cfg.live.pipeline
+        self._camera_confirm = cfg.live.camera is not None and pl.perception and pl.camera_confirm
+        self._frames_sent = 0  # camera frames handed to the perception worker
         self.last_decision = None
         self.last_guidance = None
         self.errors: list[str] = []
@@ -443,12 +509,14 @@ class LiveApp:
             if lc.pipeline.perception:
                 self.perc_worker = _Worker("perception", c)
                 self.perc_worker.start()
-                parts += ["detector", f"tracker({c.tracker.kind})"]
+                parts += ["detector", "static_map", f"tracker({c.tracker.kind})"]
             self._wait_ready()
             parts.append(f"guidance({c.guidance.policy})")
             if lc.camera is not None:
                 self.camera = CameraCapture(lc.camera, self.clock_ns).open()
                 parts.append("camera")
+                if self._camera_confirm:
+                    parts.append("camera_confirm")
             self.link = MavlinkLink(lc.mavlink, self.clock_ns, on_message=self._on_mavlink).open()
             self.lidar = VelodyneUdpDriver(lc.lidar, self.clock_ns, on_scan_packets=self._on_scan_packets,
                                            on_position=self._on_lidar_position).open()
@@ -734,11 +802,35 @@ class LiveApp:
             for frame in self.camera.poll():
                 if self.bag is not None:
                     self.bag.write(TOPICS["camera"], frame)
+                if self._camera_confirm:
+                    self._frame_to_perception(frame)
         # autopilot
         self.link.tick()
         self.link.poll()
         # workers
         self._drain_workers()
+
+    def _frame_to_perception(self, frame) -> None:
+        """Pass a camera frame, with the body pose at its stamp, to the perception worker for camera confirmation.
+        Frames not of the calibrated camera's size (``rig.camera``), frames before the first navigation state and
+        frames while the worker is behind are counted and skipped (the first wrong-size one also as an event)."""
+        cam, rep = self.cfg.rig.camera, self.report
+        if frame.size_wh != (cam.width_px, cam.height_px):
+            rep.camera_frames_skipped["size"] += 1
+            if rep.camera_frames_skipped["size"] == 1:
+                self._event(self.clock_ns(), f"camera frames are {frame.size_wh[0]}x{frame.size_wh[1]} px, the "
+                            f"calibrated camera (rig.camera) {cam.width_px}x{cam.height_px}: no camera confirmation")
+            return
+        pose = self._pose_at(frame.t_ns)
+        if pose is None:
+            rep.camera_frames_skipped["no_pose"] += 1
+            return
+        used = rep.camera_counts.get("frames", 0) + rep.camera_counts.get("frame_errors", 0)
+        if self._frames_sent - used >= self.cfg.live.pipeline.max_camera_backlog:
+            rep.camera_frames_skipped["backlog"] += 1
+            return
+        self._frames_sent += 1
+        self.perc_worker.put(("frame", frame, pose[0]))
 
     def _pose_at(self, t_ns: int):
         """The newest navigation pose carried to ``t_ns`` at its velocity, with its 3x3 position covariance."""
@@ -787,8 +879,9 @@ class LiveApp:
                     if arrival is not None:
                         self._fresh_arrivals.append((arrival, t_done))
                 elif tag == "tracks":
-                    _, t_scan_end, arrival, tracks, n_det, t_done, t_start, cpu_ns = item
+                    _, t_scan_end, arrival, tracks, n_det, t_done, t_start, cpu_ns, cam = item
                     self._perc_in_flight -= 1
+                    self.report.camera_counts = cam
                     if t_scan_end is None:
                         continue
                     self.report.perception_timing_ns.append((t_start - arrival, t_done - t_start, cpu_ns))

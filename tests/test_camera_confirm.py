@@ -456,3 +456,53 @@ def test_track_flight_on_a_bag_with_camera(sim31, tmp_path):
     assert sum(d.camera_confirmed for d in d1) == s1["camera_confirmed_true"]
     with pytest.raises(ProjectionError, match="missing camera calibration"):
         track_flight(bag, traj, fc.rig.T_body_lidar, perception=cfg, T_body_cam=fc.rig.T_body_cam)
+
+
+def test_the_live_perception_worker_confirms_with_the_camera_as_the_offline_pipeline_does(sim31):
+    """The live mode's perception work (``eval.live.PerceptionWork``: what its worker process runs on the decoded
+    scans and the frames the loop passes on) with a camera: the same detections, verdicts and tracks as the offline
+    pipeline on the same records, and its counts say so. Without ``live.pipeline.camera_confirm`` it judges
+    nothing and tracks as without a camera."""
+    from eval.config import SaaConfig
+    from eval.live import PerceptionWork
+
+    fc, plan, recs = sim31
+    m_of_n = {"confirm_m": 3, "confirm_n": 4}
+
+    def live_run(camera_confirm: bool):
+        cfg = SaaConfig.model_validate({"rig": fc.rig.model_dump(), "tracker": m_of_n,
+                                        "live": {"camera": {}, "pipeline": {"camera_confirm": camera_confirm}}})
+        work = PerceptionWork(cfg)
+        tracks = []
+        for r in recs:
+            t_s = (r.t_ns - fc.start_time_ns) * 1e-9
+            if isinstance(r, CameraFrame):
+                work.frame(r, plan.trajectory.poses(np.array([t_s]))[0])
+            elif isinstance(r, LidarScan):
+                tracks.append(work.scan(r, plan.T_world_lidar(np.array([t_s + 0.1]))[0], None)[0])
+        return work, tracks
+
+    work, tr_live = live_run(True)
+    dets, verdicts, tr_off = _run(fc, plan, recs, camera=True, tracker=TrackerConfig(**m_of_n))
+    assert len(tr_live) == len(tr_off)
+    for a, b in zip(tr_live, tr_off, strict=True):
+        assert [(t.track_id, t.status) for t in a] == [(t.track_id, t.status) for t in b]
+        for ta, tb in zip(a, b, strict=True):
+            np.testing.assert_allclose(ta.position_m, tb.position_m, atol=1e-9)
+    c = work.camera_counts
+    n_frames = sum(isinstance(r, CameraFrame) for r in recs)
+    assert c["frames"] == n_frames and c["frame_errors"] == 0
+    # every detection judged once (the last frame comes after the last scan: the flush has nothing left) and
+    # confirmed as offline
+    assert c["judged"] == len(dets) == len(verdicts)
+    assert c["confirmed"] == sum(v.confirmed for _, v in verdicts) >= 4
+    assert _intruder_confirmed_scans(fc, plan, tr_live)[0] == _intruder_confirmed_scans(fc, plan, tr_off)[0]
+    off, tr_nocam = live_run(False)
+    assert off.camera_counts == {"frames": 0, "frame_errors": 0, "judged": 0, "confirmed": 0}
+    assert _intruder_confirmed_scans(fc, plan, tr_nocam)[0] > _intruder_confirmed_scans(fc, plan, tr_live)[0] + 10
+    # A frame of another size is refused with one error naming it, and counted.
+    small = CameraFrame(recs[0].t_ns + 1, np.zeros((120, 160, 3), np.uint8))
+    work2 = PerceptionWork(SaaConfig.model_validate({"rig": fc.rig.model_dump(), "live": {"camera": {}}}))
+    with pytest.raises(ProjectionError, match="camera frame at t_ns"):
+        work2.frame(small, np.eye(4))
+    assert work2.camera_counts["frame_errors"] == 1

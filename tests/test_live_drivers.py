@@ -311,3 +311,50 @@ def test_camera_from_a_video_file(tmp_path):
     assert np.all(np.diff(t) > 0) and (t[-1] - t[0]) > 0.5e9  # played at its own 20 fps
     with pytest.raises(CameraLiveError, match="cannot open camera"):
         CameraCapture(CameraLiveConfig(device=str(tmp_path / "none.avi"))).open()
+
+
+def test_the_live_loop_passes_camera_frames_to_perception_with_their_pose_and_counts_the_rest():
+    """The loop side of live camera confirmation: a frame of the calibrated size goes to the perception worker with
+    the body pose carried to its stamp; wrong-size frames (one event), frames before navigation and frames beyond the
+    worker's backlog are counted and skipped; camera confirmation off (or no perception) passes nothing."""
+    from types import SimpleNamespace
+
+    from eval.config import SaaConfig
+    from eval.live import LiveApp
+    from hw.records import CameraFrame
+
+    class Worker:
+        def __init__(self):
+            self.items = []
+
+        def put(self, item):
+            self.items.append(item)
+
+    cfg = SaaConfig.model_validate({"live": {"camera": {}, "pipeline": {"max_camera_backlog": 3}}})
+    app = LiveApp(cfg, clock_ns=lambda: 5)
+    app.perc_worker = Worker()
+    W, H = cfg.rig.camera.width_px, cfg.rig.camera.height_px
+    frame = CameraFrame(2_000_000_000, np.zeros((H, W, 3), np.uint8))
+    app._frame_to_perception(frame)  # no navigation state yet
+    assert app.report.camera_frames_skipped == {"size": 0, "no_pose": 1, "backlog": 0} and not app.perc_worker.items
+    app.nav_latest = SimpleNamespace(t_ns=1_500_000_000, T_world_body=np.eye(4), v_world_mps=np.array([2.0, 0, 0]),
+                                     covariance=None)
+    for _ in range(2):
+        app._frame_to_perception(CameraFrame(1, np.zeros((48, 64, 3), np.uint8)))
+    assert app.report.camera_frames_skipped["size"] == 2 and not app.perc_worker.items
+    assert len([e for _, e in app.report.events if "64x48 px" in e and f"{W}x{H}" in e]) == 1
+    app._frame_to_perception(frame)
+    tag, sent, T_wb = app.perc_worker.items[0]
+    assert tag == "frame" and sent is frame
+    np.testing.assert_allclose(T_wb[:3, 3], [1.0, 0.0, 0.0])  # carried 0.5 s at 2 m/s to the frame's stamp
+    for _ in range(4):
+        app._frame_to_perception(frame)
+    assert len(app.perc_worker.items) == 3 and app.report.camera_frames_skipped["backlog"] == 2
+    app.report.camera_counts = {"frames": 2, "frame_errors": 0, "judged": 0, "confirmed": 0}  # the worker used 2
+    app._frame_to_perception(frame)
+    assert len(app.perc_worker.items) == 4
+    for pipeline, policy in (({"camera_confirm": False}, "predictive"), ({"perception": False}, "none")):
+        off = LiveApp(SaaConfig.model_validate({"live": {"camera": {}, "pipeline": pipeline},
+                                                "guidance": {"policy": policy}}))
+        assert not off._camera_confirm
+    assert not LiveApp(SaaConfig())._camera_confirm  # no camera
