@@ -372,6 +372,38 @@ class PredictiveConfig(_Strict):
         "by accel x span / 2, added to its sigma (so a mature track's velocity, which follows turns, is kept), m/s^2",
     )
     velocity_fit_min_span_s: float = Field(0.3, gt=0, description="shortest span of detections for the fit, s")
+    closing_k: float = Field(
+        0.0, ge=0, le=5.0,
+        description="closing hypothesis of a track whose velocity is not measured yet: besides its own prediction it "
+        "is also probed flying at its velocity plus closing_k horizontal velocity sigmas towards the ownship (along "
+        "closing_angles_deg off that line), at constant velocity (0: off). A track born on one detection carries the "
+        "tracker's velocity prior, 0 +- 2 m/s, and the capped sigma (max_sigma_m) alone makes it a hovering target; "
+        "after 2-3 detections the factor-graph track's velocity still lags a 4 m/s head-on intruder's by half "
+        "(-1.9 +- 1.5 m/s after 2, -2.7 +- 0.9 after 3). Off by default: it made every escape larger (session 18, "
+        "seed 7, the 691 envelope encounters, predictive; against the same run without it). With the camera at its "
+        "measured rates (EncounterConfig.camera {}: 12 NMACs, LoWC 161, return p95 12.2 s, dev p95 7.86 m): k 2: 17 "
+        "NMACs (67, 651, 747, 866, 942 new), LoWC 154, return p95 13.6 s, dev p95 9.33 m; k 1: 17 (95, 421, 682, 747, "
+        "899 new), 161, 13.5 s, 8.16 m. Without a camera, k 2 on tracks of up to 3 detections with sigma >= 1 m/s: 17 "
+        "NMACs against 15 (58, 59, 117, 538, 665 new; 211, 752, 855 fixed), return p95 11.85 -> 14.0 s, dev p95 7.88 "
+        "-> 9.19 m, 73 flights not back on the path",
+    )
+    closing_min_sigma_mps: float = Field(
+        1.9, ge=0,
+        description="closing_k: the closing hypothesis is added to tracks whose horizontal velocity sigma is at least "
+        "this (1.9: the 2 m/s birth prior), m/s, and that have at most closing_max_hits detections. A coasting "
+        "track's velocity sigma grows too: by the sigma alone (no hit limit, k 2) 60 seed-7 encounters without a "
+        "camera gave LoWC 17 -> 21 and return p95 11.4 -> 14.2 s",
+    )
+    closing_max_hits: int = Field(
+        1, ge=1, le=10,
+        description="closing_k: only tracks with at most this many detections (distinct detection times seen by "
+        "guidance) get the closing hypothesis. 1: a track born on its latest detection; with tentative_min_hits 2 the only such "
+        "tracks acted on are confirmed on one camera-confirmed detection (TrackerConfig.camera_confirms), so without "
+        "a camera the battery is unchanged",
+    )
+    closing_angles_deg: tuple[float, ...] = Field(
+        (0.0,), description="directions of the closing hypotheses, deg off the line from the track to the ownship"
+    )
     cpa_handback: bool = Field(
         True,
         description="while avoiding, the conflict lasts exactly until the closest approach (along the nominal "

@@ -177,7 +177,7 @@ class Guidance:
         if cfg.policy == "predictive":
             active = self._remember(t_ns, active, p)
             self.last_tracks = active
-            v_target, reason = self._predictive(t_ns, dt, p, v, active)
+            v_target, reason = self._predictive(t_ns, dt, p, v, self._closing_hypotheses(active, p))
         else:
             self.tau_s += dt
             p_d, v_d, a_d = self.mission.sample(self.tau_s)
@@ -285,6 +285,38 @@ class Guidance:
                     del keep[i]
         self._memory = keep
         return tracks + [tr for i, (tr, _, _) in self._memory.items() if i not in now_ids]
+
+    def _closing_hypotheses(self, tracks: list[TrackEstimate], p: np.ndarray) -> list[TrackEstimate]:
+        """The tracks plus, for each one whose velocity is not measured yet (at most ``closing_max_hits`` detections
+        and a horizontal velocity sigma at least ``closing_min_sigma_mps``), copies of it flying at its velocity plus ``closing_k`` sigmas towards the ownship
+        at ``p`` (m), and ``closing_angles_deg`` off that line, at constant velocity from its present position.
+
+        A track confirmed on its first detection (by the camera) carries the tracker's birth velocity, about zero with
+        a 2 m/s sigma; the probe caps the sigma (``max_sigma_m``), so alone it is a hovering target, while the
+        intruder may as well be coming straight in. The search then keeps clear of both; the copy goes once the
+        detections measure a velocity. Copies keep the track's id (they are hypotheses of one intruder)."""
+        pc = self.cfg.predictive
+        if pc.closing_k <= 0.0 or not tracks:
+            return tracks
+        out = list(tracks)
+        for tr in tracks:
+            hits = self._hits.get(tr.track_id, (None, None))[1]
+            if hits is None:  # remembered, no longer in the tracker output: its count when it was stored
+                hits = self._memory[tr.track_id][2] if tr.track_id in self._memory else pc.closing_max_hits + 1
+            if hits > pc.closing_max_hits:
+                continue
+            a, b, d = tr.cov_pv[3, 3], tr.cov_pv[3, 4], tr.cov_pv[4, 4]
+            sig = float(np.sqrt(max(0.5 * (a + d) + np.sqrt(max(0.25 * (a - d) ** 2 + b * b, 0.0)), 0.0)))
+            los = p[:2] - tr.position_m[:2]
+            if sig < pc.closing_min_sigma_mps or float(np.hypot(los[0], los[1])) < 1e-6:
+                continue
+            base = float(np.arctan2(los[1], los[0]))
+            for ang in pc.closing_angles_deg:
+                psi = base + np.deg2rad(ang)
+                vel = tr.velocity_mps + pc.closing_k * sig * np.array([np.cos(psi), np.sin(psi), 0.0])
+                vel[2] = tr.velocity_mps[2]
+                out.append(replace(tr, velocity_mps=vel, acceleration_mps2=np.zeros(3), predictions=()))
+        return out
 
     def _fit_velocities(self, tracks: list[TrackEstimate]) -> list[TrackEstimate]:
         """Each track, with its velocity replaced by a constant-velocity least-squares fit to its own position

@@ -51,6 +51,10 @@ Timing (session 7). ``timing_robust`` (on): a candidate counts as conflict-free 
 once (after the jerk ramp only): the latency is an assumption, and a turn back towards the path beside an intruder
 that was clear only because the ownship "keeps drifting outwards for another 0.5 s" took a vehicle that answered
 sooner into well clear. The pass boost and the hand-back checks live in :class:`saa_guidance.guidance.Guidance`.
+
+Unmeasured velocity (session 18, off). ``closing_k`` adds, for a track born on its latest detection (e.g. confirmed
+by the camera), a copy flying at the ownship at ``closing_k`` velocity sigmas (``Guidance._closing_hypotheses``);
+measured, it made escapes larger and NMACs no fewer, so it is off (see its description).
 """
 
 from __future__ import annotations

@@ -143,6 +143,44 @@ def _straight_guidance(pred: dict):
     return Guidance(mission, GuidanceConfig.from_mapping({"predictive": pred}))
 
 
+def test_a_track_with_no_measured_velocity_is_also_avoided_as_coming_straight_at_the_ownship():
+    # closing_k (off by default, measured): a track born on one (camera-confirmed) detection 12 m ahead, 6.5 m to the
+    # side, has the tracker's prior velocity, 0 +- 2 m/s. As a hovering target inside the capped 2-sigma blob it
+    # passes 6.5 m off, outside well clear (4 m + 2 m shrink); flying at the ownship at 2 x 2 m/s, as it may, not.
+    p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
+    born = _track([12.0, 6.5, 10.0], [0, 0, 0], 0, sigma_v=2.0, horizons=())
+    on = {"closing_k": 2.0}
+
+    def first_step(track, choice=False, **pred):
+        g = _straight_guidance(pred)
+        out = g.step(0, NavState(0, p, v), [track], 0)
+        return (out, g.last_choice) if choice else out
+
+    assert first_step(born).reason == Reason.FOLLOWING  # off (the default): the hovering blob only
+    out, choice = first_step(born, choice=True, **on)
+    assert out.reason == Reason.AVOIDING and choice.nominal_conflict
+    assert choice.velocity_mps[1] < -1.0  # steps away from its line of approach
+    # The same track once its velocity is measured (at rest, sigma 0.3 m/s): no closing copy, no conflict.
+    measured = _track([12.0, 6.5, 10.0], [0, 0, 0], 0, sigma_v=0.3, horizons=())
+    assert first_step(measured, **on).reason == Reason.FOLLOWING
+    # A measured velocity with a sigma above closing_min_sigma_mps gets the copy too: that is the threshold.
+    loose = _track([12.0, 6.5, 10.0], [0, 0, 0], 0, sigma_v=1.2, horizons=())
+    assert first_step(loose, closing_min_sigma_mps=1.0, **on).reason == Reason.AVOIDING
+    assert first_step(loose, **on).reason == Reason.FOLLOWING
+    # A track guidance has seen detected more often than closing_max_hits (1) gets no copy, whatever its sigma: a
+    # tentative one, acted on from its second detection (tentative_min_hits 2).
+    def second_detection(**pred):
+        g = _straight_guidance({**on, **pred})
+        for k in range(2):
+            t = k * S // 10
+            tr = _track([12.0, 6.5, 10.0], [0, 0, 0], t, sigma_v=2.0, horizons=(), status="tentative")
+            out = g.step(t, NavState(t, p + v * 0.1 * k, v), [tr], t)
+        return out.reason
+
+    assert second_detection() == Reason.FOLLOWING
+    assert second_detection(closing_max_hits=2) == Reason.AVOIDING
+
+
 def test_a_single_scan_tentative_track_is_ignored_until_its_second_detection():
     g = _straight_guidance({"tentative_min_hits": 2, "reflex_range_m": 0.0})
     p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
