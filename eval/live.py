@@ -488,6 +488,8 @@ class LiveApp:
         pl = cfg.live.pipeline
         self._camera_confirm = cfg.live.camera is not None and pl.perception and pl.camera_confirm
         self._frames_sent = 0  # camera frames handed to the perception worker
+        self._camera_worker_counts: dict = {}  # the worker's camera counts (PerceptionWork.camera_counts), cumulative
+        self._camera_counts_base: dict = {}  # ... at the start of this session (the report counts the session's)
         self.last_decision = None
         self.last_guidance = None
         self.errors: list[str] = []
@@ -659,6 +661,7 @@ class LiveApp:
         # every run is a new session: a fresh supervisor (authority is never carried over) and mission
         self._stop = False
         self.report = LiveReport(parts=self.report.parts, run_dir=self.report.run_dir)
+        self._camera_counts_base = dict(self._camera_worker_counts)
         self.supervisor = Supervisor(self.cfg.live.supervisor)
         self.guidance = None
         self.nav_origin = None if self.nav_latest is None else np.array(self.nav_latest.position_m, dtype=float)
@@ -825,8 +828,9 @@ class LiveApp:
         if pose is None:
             rep.camera_frames_skipped["no_pose"] += 1
             return
-        used = rep.camera_counts.get("frames", 0) + rep.camera_counts.get("frame_errors", 0)
-        if self._frames_sent - used >= self.cfg.live.pipeline.max_camera_backlog:
+        done = self._camera_worker_counts
+        if self._frames_sent - done.get("frames", 0) - done.get("frame_errors", 0) >= \
+                self.cfg.live.pipeline.max_camera_backlog:
             rep.camera_frames_skipped["backlog"] += 1
             return
         self._frames_sent += 1
@@ -881,7 +885,8 @@ class LiveApp:
                 elif tag == "tracks":
                     _, t_scan_end, arrival, tracks, n_det, t_done, t_start, cpu_ns, cam = item
                     self._perc_in_flight -= 1
-                    self.report.camera_counts = cam
+                    self._camera_worker_counts = cam
+                    self.report.camera_counts = {k: n - self._camera_counts_base.get(k, 0) for k, n in cam.items()}
                     if t_scan_end is None:
                         continue
                     self.report.perception_timing_ns.append((t_start - arrival, t_done - t_start, cpu_ns))

@@ -32,7 +32,7 @@ pytestmark = pytest.mark.slow
 LOADED_MACHINE = dict(imu_timeout_s=0.6, lidar_timeout_s=0.75, startup_grace_s=60.0)
 
 
-def _config(mport: int, lport: int, pport: int, vn_device: str, **sup) -> SaaConfig:
+def _config(mport: int, lport: int, pport: int, vn_device: str, camera=None, **sup) -> SaaConfig:
     return SaaConfig(
         live=LiveConfig(
             mavlink=MavlinkConfig(url=f"udpin:127.0.0.1:{mport}"),
@@ -40,6 +40,7 @@ def _config(mport: int, lport: int, pport: int, vn_device: str, **sup) -> SaaCon
             vn200=VnSerialConfig(port=vn_device, baud=921600, ack_timeout_s=0.05),
             supervisor=SupervisorConfig(**{**LOADED_MACHINE, **sup}),
             pipeline={"nav_max_age_s": 2.0},
+            camera=camera,
         ),
         guidance={"nav_timeout_s": 2.0},
     )
@@ -48,10 +49,10 @@ def _config(mport: int, lport: int, pport: int, vn_device: str, **sup) -> SaaCon
 class Rig:
     """Streamer + app + simulator, and one session at a time."""
 
-    def __init__(self, kind: str, **sup) -> None:
+    def __init__(self, kind: str, camera=None, **sup) -> None:
         self.mport, lport, pport = free_udp_port(), free_udp_port(), free_udp_port()
         self.stream = StreamerProcess({"static_hover_s": 300.0}, lidar_port=lport, position_port=pport).start()
-        self.app = LiveApp(_config(self.mport, lport, pport, self.stream.vn_device, **sup)).open()
+        self.app = LiveApp(_config(self.mport, lport, pport, self.stream.vn_device, camera, **sup)).open()
         self.sim = SimProcess(kind, self.mport).start()
 
     def close(self) -> None:
@@ -258,3 +259,27 @@ def test_px4_offboard_after_a_setpoint_stream(rig):
     stops = [r_ for _, s, r_ in rep.supervisor_history if s == "stopped"]
     assert stops and "mode changed to POSCTL" in stops[0]
     assert px4.query()["mode"] == "POSCTL"
+
+
+def test_camera_frames_reach_the_perception_worker_with_their_poses(tmp_path):
+    """Live camera confirmation end to end: a 720p camera (a video file through OpenCV, 10 fps, handed over at 5 Hz)
+    beside the streamed hover; its frames go to the perception worker, which uses them (none refused, none of the
+    wrong size), and the session's report counts them."""
+    import cv2
+
+    video = tmp_path / "camera.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (1280, 720))
+    img = np.tile(np.linspace(40, 200, 1280, dtype=np.uint8)[None, :, None], (720, 1, 3))
+    for _ in range(400):
+        w.write(img)
+    w.release()
+    r = Rig("arducopter", camera={"device": str(video), "rate_hz": 5.0})
+    try:
+        assert "camera_confirm" in r.app.report.parts
+        rep, _ = r.session(active_s=3.0, after_s=0.0)
+        c, skipped = rep.camera_counts, rep.camera_frames_skipped
+        assert skipped["size"] == 0 and c.get("frame_errors", 0) == 0, (c, skipped, rep.events)
+        assert c.get("frames", 0) >= 5, (c, skipped)
+        assert c["judged"] >= c["confirmed"] >= 0
+    finally:
+        r.close()

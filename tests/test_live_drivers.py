@@ -350,7 +350,7 @@ def test_the_live_loop_passes_camera_frames_to_perception_with_their_pose_and_co
     for _ in range(4):
         app._frame_to_perception(frame)
     assert len(app.perc_worker.items) == 3 and app.report.camera_frames_skipped["backlog"] == 2
-    app.report.camera_counts = {"frames": 2, "frame_errors": 0, "judged": 0, "confirmed": 0}  # the worker used 2
+    app._camera_worker_counts = {"frames": 2, "frame_errors": 0, "judged": 0, "confirmed": 0}  # the worker used 2
     app._frame_to_perception(frame)
     assert len(app.perc_worker.items) == 4
     for pipeline, policy in (({"camera_confirm": False}, "predictive"), ({"perception": False}, "none")):
