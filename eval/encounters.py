@@ -129,7 +129,13 @@ class EncounterConfig(_Strict):
         "12.05 s, 7.83 m; 0.8: 11 (292 fixed too), LoWC 154, 12.35 s, 7.93 m. Seed 11, all 400 at 0.5: envelope "
         "NMACs 11 -> 11 (119, 350 new; 23, 196 fixed), LoWC 172 -> 167, return p95 12.0 -> 12.4 s (the field's: "
         "11.5), dev p95 7.68 -> 7.56 m. Acting on the first detection clears fast head-ons but hands a track with no "
-        "measured velocity to guidance, and the returns grow",
+        "measured velocity to guidance, and the returns grow. At the measured defaults ({}: 0.6, clutter 0.012; "
+        "session 18, whole batteries, against no camera): seed 7, 1000: predictive envelope NMACs 15 -> 12 (17, 211, "
+        "535 fixed, none new), all NMACs 213 -> 194, LoWC 412 -> 394, return p95 11.3 -> 11.8 s (the field's: 11.8), "
+        "dev p95 7.57 -> 7.67 m (8.03); seed 11, 400: envelope NMACs 11 -> 11 (119, 350 new; 23, 196 fixed), all 97 "
+        "-> 93, LoWC 172 -> 167, return p95 12.0 -> 12.5 s (11.5), dev p95 7.68 -> 7.59 m (7.78). Part of the longer "
+        "return tail is encounters that were NMACs without any avoidance (return 0) and are now avoided (seed 7: "
+        "882, 66, 130, 648); part is the camera's false confirmations of clutter",
     )
     sensing: Literal["detection_model", "lidar"] = Field(
         "detection_model",

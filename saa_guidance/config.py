@@ -347,6 +347,17 @@ class PredictiveConfig(_Strict):
         "412, dev p95 7.60 -> 7.57 m, return p95 11.3 s both. Dropping such a pair from track_memory_s as well "
         "(seed 11): return p95 11.9 s but LoWC 177, so it stays remembered for that 1.5 s",
     )
+    memory_min_hits: int = Field(
+        1, ge=1, le=20,
+        description="track_memory_s / close_memory_s only for a confirmed track with at least this many detections. "
+        "Without a camera every confirmed track has at least 2 (2 of 15), so 1 and 2 fly the same battery. 2 would "
+        "forget a track confirmed on one camera-confirmed detection, mostly clutter the camera confirmed falsely, "
+        "which remembered (4 s when close) holds the ownship off the path; but the true intruder's first confirmed "
+        "detection is often followed by misses near the range limit. Measured (session 18, seed 7, the 691 envelope "
+        "encounters, camera at its rates, predictive): 15 NMACs against 12 with 1 (67, 70, 942 new), return p95 "
+        "12.35 against 12.2 s, LoWC 164 against 161; a head-on at 4 m/s closing with a camera that confirms every "
+        "intruder detection passed at 1.99 m against 4.0 m",
+    )
     supersede_radius_m: float = Field(
         0.0, ge=0,
         description="a remembered track is forgotten once a confirmed track, updated by a detection at its own time, "

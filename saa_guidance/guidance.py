@@ -255,7 +255,9 @@ class Guidance:
         if mem_s <= 0.0:
             return tracks
         for tr in tracks:
-            if tr.confirmed:  # a tentative track that vanishes is mostly clutter: remembering it only adds swerves
+            # A tentative track that vanishes is mostly clutter: remembering it only adds swerves (and, optionally,
+            # a track confirmed on a single camera-confirmed detection: memory_min_hits).
+            if tr.confirmed and self._hits.get(tr.track_id, (None, 0))[1] >= pc.memory_min_hits:
                 self._memory[tr.track_id] = (tr, max(mem_s, pc.close_memory_s) if close(tr, pc.close_memory_range_m)
                                              else mem_s, self._hits.get(tr.track_id, (None, 0))[1])
         now_ids = {tr.track_id for tr in tracks}

@@ -236,17 +236,22 @@ def test_the_reflex_escapes_a_close_unconfirmed_detection_at_once_but_not_a_far_
 
 
 def test_a_confirmed_track_that_drops_out_is_still_avoided_within_the_track_memory():
-    for mem, expect in ((1.5, Reason.AVOIDING), (0.0, Reason.RETURNING)):
-        g = _straight_guidance({"track_memory_s": mem})
+    # Detected once or twice; with memory_min_hits 2 a track confirmed on one (camera-confirmed) detection is not.
+    cases = ((1.5, 2, {}, Reason.AVOIDING), (0.0, 2, {}, Reason.RETURNING), (1.5, 1, {}, Reason.AVOIDING),
+             (1.5, 1, {"memory_min_hits": 2}, Reason.RETURNING), (1.5, 2, {"memory_min_hits": 2}, Reason.AVOIDING))
+    for mem, n_det, extra, expect in cases:
+        g = _straight_guidance({"track_memory_s": mem, **extra})
         p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
-        tr = _track([9.0, 0.0, 10.0], [-1.0, 0, 0], 0)
-        assert g.step(0, NavState(0, p, v), [tr], 0).reason == Reason.AVOIDING
+        for k in range(n_det):
+            t = k * S // 10
+            tr = _track([9.0 - 0.1 * k, 0.0, 10.0], [-1.0, 0, 0], t)
+            assert g.step(t, NavState(t, p + v * k * 0.1, v), [tr], t).reason == Reason.AVOIDING
         # the intruder falls between two VLP-16 beams: the tracker output is empty for a few scans
         reasons = []
-        for k in range(1, 6):
+        for k in range(n_det, n_det + 5):
             t = k * S // 10
             reasons.append(g.step(t, NavState(t, p + v * k * 0.1, v), [], t).reason)
-        assert reasons[-1] == expect, (mem, reasons)
+        assert reasons[-1] == expect, (mem, n_det, extra, reasons)
 
 
 def test_a_track_lost_before_the_pass_is_kept_until_its_closest_approach():
