@@ -424,7 +424,7 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
               f"setpoint {ms(res['result_to_setpoint_p95_s'])}; main loop busy per iteration p99 "
               f"{ms(res['loop_busy_p99_s'])}, max {ms(res['loop_busy_max_s'])} (its own CPU time p99 {ms(res['loop_cpu_p99_s'])}, "
               f"max {ms(res['loop_cpu_max_s'])}; {res['loop_iterations']} iterations)")
-    for name, label in (("perception", "perception (detector + tracker)"), ("nav", "localizer")):
+    for name, label in (("perception", "perception (detector, static map, tracker)"), ("nav", "localizer")):
         con.print(f"  {label} per scan (p95): queued {ms(res[f'{name}_wait_p95_s'])}, wall "
                   f"{ms(res[f'{name}_wall_p95_s'])}, CPU {ms(res[f'{name}_cpu_p95_s'])} "
                   f"(p50 {ms(res[f'{name}_cpu_p50_s'])})")
