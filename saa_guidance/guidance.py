@@ -290,8 +290,9 @@ class Guidance:
 
     def _closing_hypotheses(self, tracks: list[TrackEstimate], p: np.ndarray) -> list[TrackEstimate]:
         """The tracks plus, for each one whose velocity is not measured yet (at most ``closing_max_hits`` detections
-        and a horizontal velocity sigma at least ``closing_min_sigma_mps``), copies of it flying at its velocity plus ``closing_k`` sigmas towards the ownship
-        at ``p`` (m), and ``closing_angles_deg`` off that line, at constant velocity from its present position.
+        and a horizontal velocity sigma at least ``closing_min_sigma_mps``), copies of it flying at its velocity plus
+        ``closing_k`` sigmas towards the ownship at ``p`` (m), and ``closing_angles_deg`` off that line, at constant
+        velocity from its present position.
 
         A track confirmed on its first detection (by the camera) carries the tracker's birth velocity, about zero with
         a 2 m/s sigma; the probe caps the sigma (``max_sigma_m``), so alone it is a hovering target, while the
@@ -307,8 +308,7 @@ class Guidance:
                 hits = self._memory[tr.track_id][2] if tr.track_id in self._memory else pc.closing_max_hits + 1
             if hits > pc.closing_max_hits:
                 continue
-            a, b, d = tr.cov_pv[3, 3], tr.cov_pv[3, 4], tr.cov_pv[4, 4]
-            sig = float(np.sqrt(max(0.5 * (a + d) + np.sqrt(max(0.25 * (a - d) ** 2 + b * b, 0.0)), 0.0)))
+            sig = float(np.sqrt(max(np.linalg.eigvalsh(tr.cov_pv[3:5, 3:5])[-1], 0.0)))  # as _fit_velocities
             los = p[:2] - tr.position_m[:2]
             if sig < pc.closing_min_sigma_mps or float(np.hypot(los[0], los[1])) < 1e-6:
                 continue
