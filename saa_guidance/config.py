@@ -115,7 +115,15 @@ class PredictiveConfig(_Strict):
     use_tentative_tracks: bool = Field(
         True, description="also avoid tentative tracks: 0.2 s earlier, at the price of the odd clutter-driven swerve"
     )
-    lookahead_s: float = Field(6.0, gt=0, le=30.0, description="conflict probe horizon, s")
+    lookahead_s: float = Field(
+        6.0, gt=0, le=30.0,
+        description="conflict probe horizon, s. Shorter (session 18, seed 7, the 691 envelope encounters, predictive; "
+        "6 s: 15 NMACs, LoWC 174, return p95 11.85 s, dev p95 7.88 m, the field's dev p95 there 8.34 m): 5.5: 14 (899 "
+        "new; 752, 855 fixed), LoWC 181, 11.65 s, 8.13 m; 5.0: 13 (752, 855 fixed, none new), 169, 11.6 s, 8.35 m; "
+        "4.5: 13 (the same), 168, 11.8 s, 8.94 m; with the camera at its rates, 4.5: 12 against 12, dev 7.86 -> 8.97 "
+        "m. Later avoidance needs larger deviations, and at 5.5 four hand-built encounter tests fail (the crossing "
+        "intruder let pass, the return lead, the slow in-trail and slow encounters passed), so 6 stays",
+    )
     probe_dt_s: float = Field(
         0.2, gt=0, le=1.0,
         description="probe time step, s (a sampled closest approach errs by about (v_rel dt / 2)^2 / (2 d): 3 cm at "
