@@ -119,6 +119,9 @@ def bench_live(
                                 help="Record the session into a bag (in a temporary folder) as live mode does."),
     config: Path = typer.Option(None, "--config", help="Root config YAML: its pipeline sections, live.supervisor and "
                                 "live.pipeline are flown; the links and drivers are the benchmark's loopback ones."),
+    camera: bool = typer.Option(False, "--camera", help="Add a camera: a video of rig.camera's size played through "
+                                "OpenCV as live.camera (5 fps); the commanding session is flown with its frames sent "
+                                "to the perception worker, then with them captured and recorded only (the baseline)."),
 ) -> None:
     """Live timing: setpoint interval p99, LIDAR scan -> setpoint p95, failsafe reaction, setpoints after a pilot
     mode change; against the autopilot simulator of the tests, with the full pipeline on replayed data."""
@@ -127,7 +130,7 @@ def bench_live(
     from eval.config import load_config
 
     run_bench(Console(width=160), recording, autopilot, seconds, perception=not no_perception, record=record,
-              base=load_config(config))
+              base=load_config(config), camera=camera)
 
 
 # ------------------------------------------------------------------------------------------------------ benchmark
@@ -175,12 +178,40 @@ def _bare_loop(app, seconds: float, rate_hz: float) -> tuple[list[int], list[int
     return sends, lat
 
 
+def _bench_video(path: Path, width_px: int, height_px: int, seconds: float, fps: float = 5.0) -> Path:
+    """A video file for ``saa bench live --camera``: ``seconds`` of one synthetic street-like frame (sky gradient,
+    textured blocks for buildings, seeded) at ``fps``, MJPG, so every frame is decoded as a webcam's would be."""
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    img = np.empty((height_px, width_px, 3), dtype=np.uint8)
+    img[:] = np.linspace(230, 150, height_px, dtype=np.uint8)[:, None, None]
+    for _ in range(40):
+        x0, w = int(rng.integers(0, width_px)), int(rng.integers(width_px // 40, width_px // 6))
+        top = int(rng.integers(height_px // 5, height_px // 2))
+        img[top:, x0:x0 + w] = rng.integers(40, 200, 3, dtype=np.uint8)
+    noise = rng.normal(0.0, 6.0, img.shape)
+    img = np.clip(img + noise, 0, 255).astype(np.uint8)
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (width_px, height_px))
+    if not w.isOpened():
+        from hw.errors import SaaError
+
+        raise SaaError(f"saa bench live --camera: OpenCV cannot write the MJPG video {path}")
+    for _ in range(int(seconds * fps)):
+        w.write(img)
+    w.release()
+    return path
+
+
 def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perception: bool = True,
-              record: bool = True, base=None) -> dict:
+              record: bool = True, base=None, camera: bool = False) -> dict:
     """Fly the scenarios of ``saa bench live`` and print the figures; returns them (s unless named). ``record``:
     record the session into a bag in a temporary folder (removed afterwards), as every live session does.
     ``base``: the root configuration to fly (default: all defaults); its links and drivers are replaced by the
-    benchmark's loopback ones."""
+    benchmark's loopback ones. ``camera``: a synthetic video of rig.camera's size as live.camera; the commanding
+    session is then flown twice, with the frames sent to the perception worker and with them only captured and
+    recorded (the camera's baseline, figures under ``res["camera"]``)."""
     import os
     import shutil
     import tempfile
@@ -198,6 +229,8 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
 
     if autopilot not in ("arducopter", "px4"):
         raise ConfigError(f"--autopilot must be arducopter or px4, got {autopilot!r}")
+    if camera and not perception:
+        raise ConfigError("saa bench live: --camera needs the perception pipeline (drop --no-perception)")
     sim_mod = _test_simulator()
     load_before = os.getloadavg()
     mport, lport, pport = (sim_mod.free_udp_port() for _ in range(3))
@@ -207,17 +240,27 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
     con.print(f"saa bench live: {autopilot} simulator, {'recording ' + str(recording) if recording else 'simulated hover'}"
               f" replayed in real time; starting the pipeline ...")
     stream = StreamerProcess(source, lidar_port=lport, position_port=pport).start()
-    rec_dir = None
+    rec_dir = tmp_dir = None
     try:
-        rec_dir = Path(tempfile.mkdtemp(prefix="saa-bench-live-")) if record else None
         base = base if base is not None else SaaConfig()
+        tmp_dir = Path(tempfile.mkdtemp(prefix="saa-bench-live-")) if (record or camera) else None
+        rec_dir = tmp_dir if record else None
+        cam_cfg = None
+        if camera:
+            from hw.camera_live import CameraLiveConfig
+
+            cw, ch = base.rig.camera.width_px, base.rig.camera.height_px
+            # long enough for every scenario (the video ends the camera's stream at its end)
+            video = _bench_video(tmp_dir / "camera.avi", cw, ch, seconds * 2 + 120.0)
+            cam_cfg = CameraLiveConfig(device=str(video), width_px=cw, height_px=ch, rate_hz=5.0)
+            con.print(f"  camera: {video.name}, {cw}x{ch} px, 5 frames/s")
         live = LiveConfig.model_validate({
             **dict(base.live),
             "mavlink": MavlinkConfig(url=f"udpin:127.0.0.1:{mport}"),
             "lidar": LidarUdpConfig(bind_address="127.0.0.1", data_port=lport, position_port=pport),
             "vn200": VnSerialConfig(port=stream.vn_device, baud=921600, ack_timeout_s=0.05),
-            "camera": None,
-            "pipeline": base.live.pipeline.model_copy(update={"perception": perception}),
+            "camera": cam_cfg,
+            "pipeline": base.live.pipeline.model_copy(update={"perception": perception, "camera_confirm": camera}),
             "record": base.live.record.model_copy(update={"dir": None if rec_dir is None else rec_dir / "run"}),
         })
         guidance = base.guidance if perception else base.guidance.model_copy(update={"policy": "none"})
@@ -226,8 +269,8 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
         app = LiveApp(cfg).open()
     except BaseException:
         stream.finish()
-        if rec_dir is not None:
-            shutil.rmtree(rec_dir, ignore_errors=True)  # our own temporary folder
+        if tmp_dir is not None:
+            shutil.rmtree(tmp_dir, ignore_errors=True)  # our own temporary folder
         raise
     sim = sim_mod.SimProcess(autopilot, mport).start()
     res: dict = {"parts": app.report.parts}
@@ -288,9 +331,12 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
     def first_state(rep, state):
         return next((t for t, s_, _ in rep.supervisor_history if s_ == state), None)
 
-    try:
+    def commanding(label):
+        """Session 1: commanding for ``seconds``; its figures (a loaded machine can end a session early, a stale
+        estimate: then it is flown again)."""
+        f: dict = {}
         for attempt in range(3):  # a loaded machine can end a session early (a stale estimate): try again
-            con.print(f"[1/6] commanding for {seconds:g} s" + (f" (attempt {attempt + 1})" if attempt else ""))
+            con.print(f"{label} commanding for {seconds:g} s" + (f" (attempt {attempt + 1})" if attempt else ""))
             rep, m = session()
             t_act = next((t_ for t_, s_, _ in rep.supervisor_history if s_ == "active"), None)
             if t_act is not None:
@@ -304,27 +350,37 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
         t = np.array(rep.setpoint_t_ns)
         iv = np.diff(t[t >= m["active"]]) * 1e-9
         busy = np.array(rep.loop_busy_ns) * 1e-9
-        res["loop_busy_p99_s"], res["loop_busy_max_s"] = _pct(busy, 99), float(busy.max()) if busy.size else np.nan
-        res["loop_iterations"] = int(busy.size)
+        f["loop_busy_p99_s"], f["loop_busy_max_s"] = _pct(busy, 99), float(busy.max()) if busy.size else np.nan
+        f["loop_iterations"] = int(busy.size)
         cpu = np.array(rep.loop_cpu_ns) * 1e-9
-        res["loop_cpu_p99_s"], res["loop_cpu_max_s"] = _pct(cpu, 99), float(cpu.max()) if cpu.size else np.nan
+        f["loop_cpu_p99_s"], f["loop_cpu_max_s"] = _pct(cpu, 99), float(cpu.max()) if cpu.size else np.nan
         for name, tim in (("perception", rep.perception_timing_ns), ("nav", rep.nav_timing_ns)):
             a_ = np.array(tim, dtype=float).reshape(-1, 3) * 1e-9
-            res[f"{name}_wait_p95_s"], res[f"{name}_wall_p95_s"], res[f"{name}_cpu_p95_s"] = (
+            f[f"{name}_wait_p95_s"], f[f"{name}_wall_p95_s"], f[f"{name}_cpu_p95_s"] = (
                 _pct(a_[:, k], 95) for k in range(3))
-            res[f"{name}_cpu_p50_s"] = _pct(a_[:, 2], 50)
-        res["result_to_setpoint_p95_s"] = _pct([x * 1e-9 for x in rep.result_to_setpoint_ns], 95)
-        res["worker_p95_s"] = _pct([(a - b) * 1e-9 for a, b in zip(rep.scan_to_setpoint_ns, rep.result_to_setpoint_ns,
+            f[f"{name}_cpu_p50_s"] = _pct(a_[:, 2], 50)
+        f["result_to_setpoint_p95_s"] = _pct([x * 1e-9 for x in rep.result_to_setpoint_ns], 95)
+        f["worker_p95_s"] = _pct([(a - b) * 1e-9 for a, b in zip(rep.scan_to_setpoint_ns, rep.result_to_setpoint_ns,
                                                                    strict=True)], 95)
-        res["interval_p99_s"] = _pct(iv, 99)
-        res["interval_max_s"] = float(iv.max()) if iv.size else float("nan")
+        f["interval_p99_s"] = _pct(iv, 99)
+        f["interval_max_s"] = float(iv.max()) if iv.size else float("nan")
         lat = [x * 1e-9 for x in rep.scan_to_setpoint_ns]
-        res["latency_p95_s"], res["latency_p50_s"] = _pct(lat, 95), _pct(lat, 50)
-        res["latency_source"] = rep.latency_source
-        res["scans"], res["nav_skipped"], res["perc_skipped"] = rep.n_scans, rep.nav_skipped_scans, \
+        f["latency_p95_s"], f["latency_p50_s"] = _pct(lat, 95), _pct(lat, 50)
+        f["latency_source"] = rep.latency_source
+        f["scans"], f["nav_skipped"], f["perc_skipped"] = rep.n_scans, rep.nav_skipped_scans, \
             rep.perception_skipped_scans
-        res["session1_end"] = "; ".join(r for _, s_, r in rep.supervisor_history if s_ in ("failsafe", "stopped"))
-        res["session1_active_s"] = ((t[-1] if t.size else m["active"]) - m["active"]) * 1e-9
+        f["session1_end"] = "; ".join(r for _, s_, r in rep.supervisor_history if s_ in ("failsafe", "stopped"))
+        f["session1_active_s"] = ((t[-1] if t.size else m["active"]) - m["active"]) * 1e-9
+        f["camera_counts"], f["camera_skipped"] = dict(rep.camera_counts), dict(rep.camera_frames_skipped)
+        return f
+
+    try:
+        res.update(commanding("[1/6]"))
+        if camera:
+            restore()
+            app.set_camera_confirm(False)  # the camera's baseline: frames captured and recorded, not sent
+            res["camera_off"] = commanding("[1/6, camera baseline: frames not sent to perception]")
+            app.set_camera_confirm(True)
         restore()
         reactions = {}
         for k, (name, fault, limit) in enumerate((
@@ -393,8 +449,8 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
         app.close()
         sim.stop()
         stream.finish()
-        if rec_dir is not None:
-            shutil.rmtree(rec_dir, ignore_errors=True)  # our own temporary folder
+        if tmp_dir is not None:
+            shutil.rmtree(tmp_dir, ignore_errors=True)  # our own temporary folder
     load_after = os.getloadavg()
 
     def ms(x):
@@ -428,6 +484,28 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
         con.print(f"  {label} per scan (p95): queued {ms(res[f'{name}_wait_p95_s'])}, wall "
                   f"{ms(res[f'{name}_wall_p95_s'])}, CPU {ms(res[f'{name}_cpu_p95_s'])} "
                   f"(p50 {ms(res[f'{name}_cpu_p50_s'])})")
+    if "camera_off" in res:
+        off = res["camera_off"]
+        cam = Table(title="camera: frames sent to the perception worker, against captured and recorded only "
+                          "(the same app, the session flown again)")
+        for col in ("figure (session 1)", "frames sent", "captured only", "sent / captured only"):
+            cam.add_column(col)
+        for key, label in (("perception_cpu_p95_s", "perception CPU per scan p95"),
+                           ("perception_wall_p95_s", "perception wall per scan p95"),
+                           ("latency_p95_s", "LIDAR scan arrival -> setpoint p95"),
+                           ("interval_p99_s", "setpoint interval p99"),
+                           ("loop_busy_p99_s", "main loop busy per iteration p99"),
+                           ("loop_cpu_p99_s", "main loop CPU per iteration p99")):
+            cam.add_row(label, ms(res[key]), ms(off[key]), ratio(res[key], off[key]))
+        con.print(cam)
+        c, sk = res["camera_counts"], res["camera_skipped"]
+        con.print(f"  camera, frames sent: {c.get('frames', 0)} used by the worker, {c.get('frame_errors', 0)} "
+                  f"refused; {c.get('judged', 0)} detections judged, {c.get('confirmed', 0)} confirmed; skipped by "
+                  f"the loop: {sk.get('size', 0)} of another size, {sk.get('no_pose', 0)} before a pose, "
+                  f"{sk.get('backlog', 0)} behind the worker")
+        if not c.get("judged", 0):
+            con.print("  no detection was judged (nothing to detect in the simulated hover): these figures are the "
+                      "frames' transport and bookkeeping; `saa bench camera` times the confirmation itself")
     con.print(f"  recording: {'on (a bag in a temporary folder)' if record else 'off'}; load average (1, 5, 15 min) "
               f"before {', '.join(f'{x:.2f}' for x in load_before)}, after {', '.join(f'{x:.2f}' for x in load_after)} "
               f"on {os.cpu_count()} cores")

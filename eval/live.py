@@ -60,7 +60,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.config import LiveConfig, SaaConfig
-from hw.errors import SaaError
+from hw.errors import ConfigError, SaaError
 from hw.mavlink import MavlinkConfig
 
 __all__ = ["LiveApp", "LiveConfig", "LiveError", "LiveReport", "SaaConfig", "TOPICS", "live_nav_inputs"]
@@ -812,6 +812,16 @@ class LiveApp:
         self.link.poll()
         # workers
         self._drain_workers()
+
+    def set_camera_confirm(self, on: bool) -> None:
+        """Send camera frames to the perception worker (``on``) or only capture and record them, from the next loop
+        iteration (``saa bench live --camera`` flies its baseline so). Only an app opened with camera confirmation
+        (``live.camera``, perception and ``live.pipeline.camera_confirm``) can turn it on."""
+        pl = self.cfg.live.pipeline
+        if on and not (self.cfg.live.camera is not None and pl.perception and pl.camera_confirm):
+            raise ConfigError("camera confirmation needs live.camera, live.pipeline.perception and "
+                              "live.pipeline.camera_confirm when the app is opened")
+        self._camera_confirm = bool(on)
 
     def _frame_to_perception(self, frame) -> None:
         """Pass a camera frame, with the body pose at its stamp, to the perception worker for camera confirmation.

@@ -357,4 +357,31 @@ def test_the_live_loop_passes_camera_frames_to_perception_with_their_pose_and_co
         off = LiveApp(SaaConfig.model_validate({"live": {"camera": {}, "pipeline": pipeline},
                                                 "guidance": {"policy": policy}}))
         assert not off._camera_confirm
+        with pytest.raises(ConfigError, match="needs live.camera, live.pipeline.perception"):
+            off.set_camera_confirm(True)  # nothing to confirm with: the worker was built without the confirmer
+        off.set_camera_confirm(False)
     assert not LiveApp(SaaConfig())._camera_confirm  # no camera
+    app.set_camera_confirm(False)  # saa bench live --camera's baseline: captured and recorded, not sent
+    assert not app._camera_confirm
+    app.set_camera_confirm(True)
+    assert app._camera_confirm
+
+
+def test_the_live_benchmark_camera_video(tmp_path):
+    """saa bench live --camera plays a synthetic MJPG video of the calibrated camera's size: it opens through the
+    live camera driver, holds the asked number of frames, and has texture (not one flat colour)."""
+    import cv2
+
+    from eval.cli_live import _bench_video
+
+    video = _bench_video(tmp_path / "cam.avi", 1280, 720, seconds=2.0, fps=5.0)
+    cap = cv2.VideoCapture(str(video))
+    frames = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        frames.append(img)
+    cap.release()
+    assert len(frames) == 10 and frames[0].shape == (720, 1280, 3)
+    assert float(frames[0].std()) > 20.0
