@@ -3,6 +3,7 @@ live interfaces, and the live timing benchmark."""
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -120,8 +121,9 @@ def bench_live(
     config: Path = typer.Option(None, "--config", help="Root config YAML: its pipeline sections, live.supervisor and "
                                 "live.pipeline are flown; the links and drivers are the benchmark's loopback ones."),
     camera: bool = typer.Option(False, "--camera", help="Add a camera: a video of rig.camera's size played through "
-                                "OpenCV as live.camera (5 fps); the commanding session is flown with its frames sent "
-                                "to the perception worker, then with them captured and recorded only (the baseline)."),
+                                "OpenCV as live.camera (5 fps), and (simulated hover) a drone hovering 8 m ahead; the "
+                                "commanding session is flown with the frames sent to the perception worker, then with "
+                                "them captured and recorded only (the baseline)."),
 ) -> None:
     """Live timing: setpoint interval p99, LIDAR scan -> setpoint p95, failsafe reaction, setpoints after a pilot
     mode change; against the autopilot simulator of the tests, with the full pipeline on replayed data."""
@@ -235,6 +237,10 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
     load_before = os.getloadavg()
     mport, lport, pport = (sim_mod.free_udp_port() for _ in range(3))
     source = str(recording) if recording is not None else {"static_hover_s": 3600.0}
+    if camera and recording is None:
+        # A drone hovering 8 m ahead on the +3 deg beam: detected on every sweep, in the camera's view, so the
+        # perception worker judges a detection against a frame on every scan.
+        source["intruder_at_lidar_m"] = (8.0, 0.0, 8.0 * math.tan(math.radians(3.0)))
     hold_mode = "LOITER" if autopilot == "arducopter" else "AUTO.LOITER"
     start_mode = "LOITER" if autopilot == "arducopter" else "POSCTL"
     con.print(f"saa bench live: {autopilot} simulator, {'recording ' + str(recording) if recording else 'simulated hover'}"
@@ -504,8 +510,8 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
                   f"the loop: {sk.get('size', 0)} of another size, {sk.get('no_pose', 0)} before a pose, "
                   f"{sk.get('backlog', 0)} behind the worker")
         if not c.get("judged", 0):
-            con.print("  no detection was judged (nothing to detect in the simulated hover): these figures are the "
-                      "frames' transport and bookkeeping; `saa bench camera` times the confirmation itself")
+            con.print("  no detection was judged: these figures are the frames' transport and bookkeeping only "
+                      "(`saa bench camera` times the confirmation itself)")
     con.print(f"  recording: {'on (a bag in a temporary folder)' if record else 'off'}; load average (1, 5, 15 min) "
               f"before {', '.join(f'{x:.2f}' for x in load_before)}, after {', '.join(f'{x:.2f}' for x in load_after)} "
               f"on {os.cpu_count()} cores")

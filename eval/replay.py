@@ -22,7 +22,7 @@ import socket
 import threading
 import time
 import tty
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -120,17 +120,21 @@ def shift_packet_clock(packet: bytes, shift_ns: int, kind: str = "lidar") -> byt
     return packet[:at] + toh.to_bytes(4, "little") + packet[at + 4:]
 
 
-def static_hover_records(duration_s: float, seed: int = 0, period_s: float = 1.0) -> Iterator:
-    """A static hover over the simulated city (no intruder), ``duration_s`` long, in time order.
+def static_hover_records(duration_s: float, seed: int = 0, period_s: float = 1.0,
+                         intruder_at_lidar_m: Sequence[float] | None = None) -> Iterator:
+    """A static hover over the simulated city, ``duration_s`` long, in time order: no intruder, or with
+    ``intruder_at_lidar_m`` a drone hovering still at that position in the LIDAR frame (m).
 
     One ``period_s`` of the simulator's hover (LIDAR sweeps back to back, IMU, GNSS) is simulated once and repeated
     with shifted stamps: the scene and the pose do not change, so the repetition is seamless and cheap.
     """
-    from eval.sim.config import FlightConfig
+    from eval.sim.config import FlightConfig, IntruderConfig
     from eval.sim.flight import simulate_flight
     from hw.records import GnssFix, ImuSample, LidarScan
 
-    cfg = FlightConfig(seed=seed, duration_s=period_s, hover_s=period_s + 10.0, intruder=False)
+    hover = None if intruder_at_lidar_m is None else tuple(float(x) for x in intruder_at_lidar_m)
+    cfg = FlightConfig(seed=seed, duration_s=period_s, hover_s=period_s + 10.0, intruder=hover is not None,
+                       intruder_cfg=IntruderConfig(hover_at_lidar_m=hover))
     base = [r for r in simulate_flight(cfg) if isinstance(r, LidarScan | ImuSample | GnssFix)]
     if not base:
         raise ReplayError("static_hover_records: the simulator produced no records")
@@ -175,7 +179,8 @@ class LiveStreamer:
     """Stream records (or raw pcap datagrams) to the live interfaces. Use as a context manager.
 
     source: a recording path (anything :func:`hw.recording.open_recording` reads, or a ``.pcap``), an iterable
-        of records already in time order, or ``{"static_hover_s": D, "seed": k}`` for :func:`static_hover_records`.
+        of records already in time order, or ``{"static_hover_s": D, "seed": k}`` (optionally
+        ``"intruder_at_lidar_m": (x, y, z)``) for :func:`static_hover_records`.
     lidar_port / position_port: UDP destination ports on ``host`` (127.0.0.1).
     vn: True makes a pseudo-terminal (``vn_device`` is its slave path); False sends no IMU.
     speed: 1.0 = real time. max_duration_s: stop after this much recording time. max_late_s: when this process was
@@ -280,8 +285,9 @@ class LiveStreamer:
                 elif d.dst_port == 8308:
                     yield d.host_t_ns, "pos", d.payload
             return
-        if isinstance(src, dict):  # {"static_hover_s": D, "seed": k}: picklable for StreamerProcess
-            records: Iterable = static_hover_records(float(src["static_hover_s"]), int(src.get("seed", 0)))
+        if isinstance(src, dict):  # {"static_hover_s": D, "seed": k, ...}: picklable for StreamerProcess
+            records: Iterable = static_hover_records(float(src["static_hover_s"]), int(src.get("seed", 0)),
+                                                     intruder_at_lidar_m=src.get("intruder_at_lidar_m"))
         elif isinstance(src, str | Path):
             from hw.recording import open_recording
 

@@ -389,3 +389,25 @@ def test_a_shorter_flight_is_exactly_the_start_of_a_longer_one():
             np.testing.assert_array_equal(a.gyro_radps, b.gyro_radps)
         if isinstance(a, GnssFix):
             assert (a.lat_deg, a.lon_deg, a.alt_m) == (b.lat_deg, b.lon_deg, b.alt_m)
+
+
+def test_static_hover_with_a_hovering_intruder_sees_it_on_every_sweep():
+    """The benchmarks' hover (eval.replay.static_hover_records): with ``intruder_at_lidar_m`` a drone hovers still
+    at that LIDAR-frame position, so every repeated sweep (points in the sensor frame) has returns on it; without it
+    nothing is there."""
+    from eval.replay import static_hover_records
+
+    at = np.array([8.0, 0.0, 8.0 * math.tan(math.radians(3.0))])  # on the +3 deg beam
+
+    def near(recs):
+        scans = [r for r in recs if isinstance(r, LidarScan)]
+        n = []
+        for s in scans:
+            d = np.linalg.norm(s.points_xyz - at, axis=1)
+            n.append(int(np.sum(d < 0.3)))
+        return scans, n
+
+    scans, n = near(static_hover_records(2.5, intruder_at_lidar_m=tuple(at)))
+    assert len(scans) >= 24 and min(n) >= 2, n
+    _, n0 = near(static_hover_records(1.0))
+    assert max(n0) == 0, n0

@@ -75,6 +75,11 @@ class IntruderConfig(_Strict):
     min_miss_m: float = Field(2.0, ge=0.5, description="lower bound of its lateral/vertical offset from the route")
     max_offset_m: float = Field(5.0, gt=0)
     truth_rate_hz: float = Field(100.0, gt=0)
+    hover_at_lidar_m: tuple[float, float, float] | None = Field(
+        None,
+        description="instead of flying the route: hover still at this position in the LIDAR frame at t = 0, m "
+        "(benchmarks: an intruder the detector sees on every sweep of a static hover)",
+    )
 
     @model_validator(mode="after")
     def _offsets(self):

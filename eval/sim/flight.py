@@ -208,6 +208,16 @@ def _intruder_path(cfg: FlightConfig, traj: FlatTrajectory, yaw_route, rng: np.r
 
     Its pose is a function of time only, evaluated at each LIDAR firing time by the ray caster."""
     ic = cfg.intruder_cfg
+    if ic.hover_at_lidar_m is not None:
+        T_wl = traj.poses(np.zeros(1))[0] @ cfg.rig.T_body_lidar
+        p_fix = T_wl[:3, :3] @ np.asarray(ic.hover_at_lidar_m, dtype=float) + T_wl[:3, 3]
+        R_fix = T_wl[:3, :3].copy()
+
+        def hover_fn(t_s):
+            n_t = np.atleast_1d(np.asarray(t_s, float)).size
+            return np.broadcast_to(R_fix, (n_t, 3, 3)).copy(), np.broadcast_to(p_fix, (n_t, 3)).copy()
+
+        return hover_fn
     dt = 2.0
     n = int(math.ceil((cfg.duration_s + 4.0) / dt)) + 6
     # tau oscillates, so the intruder alternately overtakes from behind and comes head-on from ahead, passing the
