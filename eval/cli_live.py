@@ -71,7 +71,8 @@ def _print_report(con, rep) -> None:
         c, k = rep.camera_counts, rep.camera_frames_skipped
         con.print(f"camera confirmation: {c.get('frames', 0)} frames used ({c.get('frame_errors', 0)} refused; "
                   f"skipped: {k['size']} wrong size, {k['no_pose']} before navigation, {k['backlog']} backlog), "
-                  f"{c.get('confirmed', 0)} of {c.get('judged', 0)} detections confirmed")
+                  f"{c.get('confirmed', 0)} of {c.get('judged', 0)} detections confirmed, "
+                  f"{c.get('not_judged', 0)} not judged (taken by a confirmed track)")
     if rep.run_dir is not None:
         con.print(f"recorded: {rep.run_dir}")
 
@@ -506,7 +507,8 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
         con.print(cam)
         c, sk = res["camera_counts"], res["camera_skipped"]
         con.print(f"  camera, frames sent: {c.get('frames', 0)} used by the worker, {c.get('frame_errors', 0)} "
-                  f"refused; {c.get('judged', 0)} detections judged, {c.get('confirmed', 0)} confirmed; skipped by "
+                  f"refused; {c.get('judged', 0)} detections judged, {c.get('confirmed', 0)} confirmed, "
+                  f"{c.get('not_judged', 0)} not judged (taken by a confirmed track); skipped by "
                   f"the loop: {sk.get('size', 0)} of another size, {sk.get('no_pose', 0)} before a pose, "
                   f"{sk.get('backlog', 0)} behind the worker")
         if not c.get("judged", 0):

@@ -68,6 +68,12 @@ class PipelineConfig(_Strict):
         "judges each detection against the nearest one (saa_perception.camera_confirm); a confirmed detection "
         "confirms its young track at once (tracker.camera_confirms). Frames must be of rig.camera's calibrated size",
     )
+    camera_judge_confirmed: bool = Field(
+        False,
+        description="camera_confirm: also judge the detections a confirmed or coasting track takes (their verdict "
+        "changes nothing in tracking). Off: saa bench live --camera, a drone hovering 8 m ahead judged on every scan, "
+        "measured perception CPU p95 1.57-1.66x and scan -> setpoint p95 1.32-1.34x with every detection judged",
+    )
     max_camera_backlog: int = Field(
         8, ge=1, description="camera frames waiting in perception before new ones are skipped"
     )

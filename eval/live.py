@@ -181,7 +181,8 @@ class PerceptionWork:
     camera-confirmed detection confirms its young track at once (``TrackerConfig.camera_confirms``).
 
     ``camera_counts``: frames used, frames refused (``frame_errors``: wrong size, out of order), detections judged,
-    detections confirmed; sent back with every scan's result."""
+    detections confirmed, detections not judged because a confirmed or coasting track takes them (``not_judged``,
+    unless ``live.pipeline.camera_judge_confirmed``); sent back with every scan's result."""
 
     def __init__(self, cfg: SaaConfig) -> None:
         from saa_perception.camera_confirm import CameraConfirmer
@@ -193,12 +194,14 @@ class PerceptionWork:
             confirmer = CameraConfirmer(CameraIntrinsics.from_rig(cfg.rig.camera), cfg.rig.T_body_cam,
                                         cfg.perception.camera_confirm, cfg.perception.fusion)
         self.pipe = IntruderPipeline(cfg.perception, cfg.tracker, T_body_lidar=cfg.nav.body_from_lidar(),
-                                     camera=confirmer)
-        self.camera_counts = {"frames": 0, "frame_errors": 0, "judged": 0, "confirmed": 0}
+                                     camera=confirmer,
+                                     camera_skip_confirmed=not cfg.live.pipeline.camera_judge_confirmed)
+        self.camera_counts = {"frames": 0, "frame_errors": 0, "judged": 0, "confirmed": 0, "not_judged": 0}
 
     def _count(self, decided) -> None:
         self.camera_counts["judged"] += len(decided)
         self.camera_counts["confirmed"] += sum(1 for _, v in decided if v.confirmed)
+        self.camera_counts["not_judged"] = self.pipe.camera_skipped
 
     def frame(self, frame, T_world_body: np.ndarray) -> None:
         """One camera frame; raises :class:`hw.errors.SaaError` (counted in ``frame_errors``) if it cannot be used."""

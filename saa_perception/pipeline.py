@@ -15,7 +15,9 @@ step or frame call that decided them. The tracker gets each detection with its v
 its scan's step (the usual case: a 30 Hz frame within 17 ms of the mid-sweep stamp has arrived by the sweep's end),
 and a later confirming verdict through ``Tracker.camera_confirm``. With ``TrackerConfig.camera_confirms`` (the
 default), a camera-confirmed detection confirms its young track at once; otherwise tracking is the same with and
-without a camera.
+without a camera. With ``camera_skip_confirmed`` (the live mode's choice) a detection that a confirmed or coasting
+track takes (:meth:`Tracker.takers`, the association the step is about to make) is not judged: its verdict would
+change nothing in tracking, and a judgement costs about as much as the rest of the scan's perception.
 
 Pure: numpy only, no I/O. Used by the demo and the live mode.
 """
@@ -101,8 +103,13 @@ class IntruderPipeline:
         map_voxel_m: float = 0.2,
         map_radius_m: float = 40.0,
         camera: CameraConfirmer | None = None,
+        camera_skip_confirmed: bool = False,
     ) -> None:
         self.detector = IntruderDetector(perception, T_body_lidar=T_body_lidar)
+        # Judge only detections that no confirmed or coasting track takes (their verdict changes nothing in
+        # tracking); skipped ones are counted in camera_skipped and keep camera_score NaN.
+        self.camera_skip_confirmed = camera_skip_confirmed
+        self.camera_skipped = 0
         self.tracker = build_tracker(tracker)
         self.map = DelayedStaticMap(map_delay_scans, map_voxel_m, map_radius_m)
         self.camera = camera
@@ -160,7 +167,12 @@ class IntruderPipeline:
             # scan's detections decided now reach the tracker with their verdict; earlier scans' go in through
             # Tracker.camera_confirm first, so the estimates of this step already count them.
             first = self._n_emitted
-            self._pending.extend((first + k, d) for k, d in enumerate(dets))
+            judge = range(len(dets))
+            if self.camera_skip_confirmed and dets:
+                takers = self.tracker.takers(t, dets)
+                judge = [k for k, st in enumerate(takers) if st not in ("confirmed", "coasting")]
+                self.camera_skipped += len(dets) - len(judge)
+            self._pending.extend((first + k, dets[k]) for k in judge)
             self._advance(scan.t_ns)
             decided = self._decide(final=False)
             now = {v.index - first: d for d, v in decided if v.index >= first}

@@ -469,9 +469,10 @@ def test_the_live_perception_worker_confirms_with_the_camera_as_the_offline_pipe
     fc, plan, recs = sim31
     m_of_n = {"confirm_m": 3, "confirm_n": 4}
 
-    def live_run(camera_confirm: bool):
+    def live_run(camera_confirm: bool, judge_confirmed: bool = False):
         cfg = SaaConfig.model_validate({"rig": fc.rig.model_dump(), "tracker": m_of_n,
-                                        "live": {"camera": {}, "pipeline": {"camera_confirm": camera_confirm}}})
+                                        "live": {"camera": {}, "pipeline": {"camera_confirm": camera_confirm,
+                                                                            "camera_judge_confirmed": judge_confirmed}}})
         work = PerceptionWork(cfg)
         tracks = []
         for r in recs:
@@ -482,23 +483,30 @@ def test_the_live_perception_worker_confirms_with_the_camera_as_the_offline_pipe
                 tracks.append(work.scan(r, plan.T_world_lidar(np.array([t_s + 0.1]))[0], None)[0])
         return work, tracks
 
-    work, tr_live = live_run(True)
     dets, verdicts, tr_off = _run(fc, plan, recs, camera=True, tracker=TrackerConfig(**m_of_n))
-    assert len(tr_live) == len(tr_off)
-    for a, b in zip(tr_live, tr_off, strict=True):
-        assert [(t.track_id, t.status) for t in a] == [(t.track_id, t.status) for t in b]
-        for ta, tb in zip(a, b, strict=True):
-            np.testing.assert_allclose(ta.position_m, tb.position_m, atol=1e-9)
-    c = work.camera_counts
     n_frames = sum(isinstance(r, CameraFrame) for r in recs)
-    assert c["frames"] == n_frames and c["frame_errors"] == 0
-    # every detection judged once (the last frame comes after the last scan: the flush has nothing left) and
-    # confirmed as offline
-    assert c["judged"] == len(dets) == len(verdicts)
-    assert c["confirmed"] == sum(v.confirmed for _, v in verdicts) >= 4
-    assert _intruder_confirmed_scans(fc, plan, tr_live)[0] == _intruder_confirmed_scans(fc, plan, tr_off)[0]
+    for judge_confirmed in (True, False):
+        work, tr_live = live_run(True, judge_confirmed)
+        # the same tracks whether or not the detections confirmed tracks take are judged
+        assert len(tr_live) == len(tr_off)
+        for a, b in zip(tr_live, tr_off, strict=True):
+            assert [(t.track_id, t.status) for t in a] == [(t.track_id, t.status) for t in b]
+            for ta, tb in zip(a, b, strict=True):
+                np.testing.assert_allclose(ta.position_m, tb.position_m, atol=1e-9)
+        assert _intruder_confirmed_scans(fc, plan, tr_live)[0] == _intruder_confirmed_scans(fc, plan, tr_off)[0]
+        c = work.camera_counts
+        assert c["frames"] == n_frames and c["frame_errors"] == 0
+        if judge_confirmed:
+            # every detection judged once (the last frame comes after the last scan: the flush has nothing left)
+            # and confirmed as offline
+            assert c["judged"] == len(dets) == len(verdicts) and c["not_judged"] == 0
+            assert c["confirmed"] == sum(v.confirmed for _, v in verdicts) >= 4
+        else:
+            # the live default: what a confirmed or coasting track takes is not judged, the rest is, as offline
+            assert c["not_judged"] > 0 and c["judged"] + c["not_judged"] == len(dets)
+            assert 1 <= c["confirmed"] < sum(v.confirmed for _, v in verdicts)
     off, tr_nocam = live_run(False)
-    assert off.camera_counts == {"frames": 0, "frame_errors": 0, "judged": 0, "confirmed": 0}
+    assert off.camera_counts == {"frames": 0, "frame_errors": 0, "judged": 0, "confirmed": 0, "not_judged": 0}
     assert _intruder_confirmed_scans(fc, plan, tr_nocam)[0] > _intruder_confirmed_scans(fc, plan, tr_live)[0] + 10
     # A frame of another size is refused with one error naming it, and counted.
     small = CameraFrame(recs[0].t_ns + 1, np.zeros((120, 160, 3), np.uint8))

@@ -234,6 +234,35 @@ def test_a_camera_confirmed_detection_confirms_a_young_track_at_once(kind):
     assert tr.tracks[0].status == "tentative"
 
 
+@pytest.mark.parametrize("kind", ["factor_graph", "cv_kf"])
+def test_takers_name_the_track_each_detection_goes_to_without_changing_anything(kind):
+    """Tracker.takers asks the next step's association ahead: the status of the track a detection would update
+    (None: a new track), and the tracker steps afterwards exactly as if it had not been asked."""
+    v = np.array([0.5, 0.0, 0.0])
+
+    def scan(k):
+        t = 0.1 * (k + 1)
+        return int(round(t * NS)), [det(t, v * t, sigma=0.05), det(t, [20.0, -5.0, 1.0 + 0.1 * k], sigma=0.05)]
+
+    cfg = TrackerConfig(kind=kind, confirm_m=3, confirm_n=4)
+    asked, plain = build_tracker(cfg), build_tracker(cfg)
+    seen = []
+    for k in range(5):
+        t_ns, d = scan(k)
+        seen.append(asked.takers(t_ns, d))
+        assert asked.takers(t_ns, d) == seen[-1]  # asking twice changes nothing
+        a, b = asked.step(t_ns, d), plain.step(t_ns, d)
+        assert [(e.track_id, e.status) for e in a] == [(e.track_id, e.status) for e in b]
+        for ea, eb in zip(a, b, strict=True):
+            np.testing.assert_array_equal(ea.position_m, eb.position_m)
+    assert seen[0] == [None, None]  # no tracks yet: both would start one
+    assert seen[1] == ["tentative", "tentative"]
+    assert seen[3][0] == "confirmed"  # 3 of 4 from the third scan on
+    t_ns, _ = scan(5)
+    far = det(0.6, [50.0, 50.0, 50.0], sigma=0.05)
+    assert asked.takers(t_ns, [far]) == [None] and asked.takers(t_ns, []) == []
+
+
 def test_clutter_never_confirms_and_does_not_steal_the_target():
     rng = np.random.default_rng(0)
     tr = build_tracker(TrackerConfig(kind="factor_graph"))

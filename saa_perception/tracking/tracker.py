@@ -126,6 +126,16 @@ class Tracker:
         self.tracks = keep
         return [self._estimate(tr, t_ns) for tr in self.tracks]
 
+    def takers(self, t_ns: int, detections: Sequence[Detection]) -> list[str | None]:
+        """The status ("tentative", "confirmed", "coasting") of the track each detection would update if the next
+        step were at ``t_ns`` with these detections (None: it would start a track). Nothing changes: it is the
+        association :meth:`step` makes, asked ahead (a camera verdict on a detection a confirmed or coasting track
+        takes changes nothing in tracking)."""
+        out: list[str | None] = [None] * len(detections)
+        for i, j in self.hypothesiser.associate(int(t_ns), [tr.estimator for tr in self.tracks], detections):
+            out[j] = self.tracks[i].status
+        return out
+
     def camera_confirm(self, det: Detection) -> int | None:
         """A late camera verdict: ``det`` (a detection already stepped, with ``camera_confirmed``) counts for the
         track that took it; with the initiator's ``camera_confirms`` a tentative one is confirmed now (its estimates
