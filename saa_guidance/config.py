@@ -137,7 +137,9 @@ class PredictiveConfig(_Strict):
         1.0, ge=0,
         description="cap on the per-axis sigma used (far-horizon covariance would block every escape), m. 0.75 "
         "(session 15, 400 encounters, seed 11): return p95 12.0 -> 10.8 s, dev p95 7.68 -> 6.75 m, but 3 new "
-        "envelope NMACs and LoWC 172 -> 198 of 400",
+        "envelope NMACs and LoWC 172 -> 198 of 400. 0.9 (session 19): seed 11 return p95 12.0 -> 11.5 s (the "
+        "field's 11.5), dev p95 7.68 -> 7.24 m, LoWC 172 -> 186, envelope NMACs 11 (none new); seed 7, 1000: "
+        "envelope NMACs 15 -> 20 (102, 741, 747, 899, 921 new), LoWC 412 -> 422, return p95 11.3 -> 11.2 s",
     )
     n_headings: int = Field(24, ge=4, le=180, description="sampled horizontal directions")
     speed_fractions: tuple[float, ...] = Field((0.1, 0.25, 0.45, 0.7, 1.0), description="of max_speed_mps")
