@@ -212,9 +212,10 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
     """Fly the scenarios of ``saa bench live`` and print the figures; returns them (s unless named). ``record``:
     record the session into a bag in a temporary folder (removed afterwards), as every live session does.
     ``base``: the root configuration to fly (default: all defaults); its links and drivers are replaced by the
-    benchmark's loopback ones. ``camera``: a synthetic video of rig.camera's size as live.camera; the commanding
-    session is then flown twice, with the frames sent to the perception worker and with them only captured and
-    recorded (the camera's baseline, figures under ``res["camera"]``)."""
+    benchmark's loopback ones. ``camera``: a synthetic video of rig.camera's size as live.camera (and, on the
+    simulated hover, a drone hovering 8 m ahead); the commanding session is then flown twice, with the frames sent to
+    the perception worker (the figures in ``res``) and with them only captured and recorded (the camera's baseline,
+    the same figures under ``res["camera_off"]``)."""
     import os
     import shutil
     import tempfile
