@@ -333,6 +333,10 @@ def test_bad_config_and_inputs_raise_clear_errors():
         FlightConfig(altitude_range_m=(2.0, 30.0))
     with pytest.raises(ValidationError, match="Extra inputs are not permitted"):
         FlightConfig(sped=3)
+    from eval.sim.config import IntruderConfig
+
+    with pytest.raises(ValidationError, match="hover_at_lidar_m.0\n  Input should be a finite number"):
+        IntruderConfig(hover_at_lidar_m=(float("nan"), 0.0, 0.0))
     with pytest.raises(ValidationError, match="body frame is at the IMU"):
         from hw.rig import Extrinsic
         FlightConfig(rig=FlightConfig().rig.model_copy(update={"body_from_imu": Extrinsic(xyz_m=(0.1, 0, 0))}))

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, model_validator
 
 from hw.rig import CameraModel, RigConfig
 
@@ -75,7 +75,7 @@ class IntruderConfig(_Strict):
     min_miss_m: float = Field(2.0, ge=0.5, description="lower bound of its lateral/vertical offset from the route")
     max_offset_m: float = Field(5.0, gt=0)
     truth_rate_hz: float = Field(100.0, gt=0)
-    hover_at_lidar_m: tuple[float, float, float] | None = Field(
+    hover_at_lidar_m: tuple[FiniteFloat, FiniteFloat, FiniteFloat] | None = Field(
         None,
         description="instead of flying the route: hover still at this position in the LIDAR frame at t = 0, m "
         "(benchmarks: an intruder the detector sees on every sweep of a static hover)",
