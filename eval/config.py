@@ -72,7 +72,8 @@ class PipelineConfig(_Strict):
         False,
         description="camera_confirm: also judge the detections a confirmed or coasting track takes (their verdict "
         "changes nothing in tracking). Off: saa bench live --camera, a drone hovering 8 m ahead judged on every scan, "
-        "measured perception CPU p95 1.57-1.66x and scan -> setpoint p95 1.32-1.34x with every detection judged",
+        "measured perception CPU p95 1.57-1.66x and scan -> setpoint p95 1.32-1.39x with every detection judged (81-85 "
+        "ms), 0.94x and 0.93x (64 ms) with only the young track's 2 of 130 judged",
     )
     max_camera_backlog: int = Field(
         8, ge=1, description="camera frames waiting in perception before new ones are skipped"

@@ -489,7 +489,9 @@ class LiveApp:
         self._imu_to_nav = False
         self._imu_fed_ns: int | None = None
         pl = cfg.live.pipeline
-        self._camera_confirm = cfg.live.camera is not None and pl.perception and pl.camera_confirm
+        # the worker was built with the camera confirmer (PerceptionWork); set_camera_confirm can pause the frames
+        self._camera_confirm_built = cfg.live.camera is not None and pl.perception and pl.camera_confirm
+        self._camera_confirm = self._camera_confirm_built
         self._frames_sent = 0  # camera frames handed to the perception worker
         self._camera_worker_counts: dict = {}  # the worker's camera counts (PerceptionWork.camera_counts), cumulative
         self._camera_counts_base: dict = {}  # ... at the start of this session (the report counts the session's)
@@ -820,8 +822,7 @@ class LiveApp:
         """Send camera frames to the perception worker (``on``) or only capture and record them, from the next loop
         iteration (``saa bench live --camera`` flies its baseline so). Only an app opened with camera confirmation
         (``live.camera``, perception and ``live.pipeline.camera_confirm``) can turn it on."""
-        pl = self.cfg.live.pipeline
-        if on and not (self.cfg.live.camera is not None and pl.perception and pl.camera_confirm):
+        if on and not self._camera_confirm_built:
             raise ConfigError("camera confirmation needs live.camera, live.pipeline.perception and "
                               "live.pipeline.camera_confirm when the app is opened")
         self._camera_confirm = bool(on)

@@ -17,7 +17,8 @@ and a later confirming verdict through ``Tracker.camera_confirm``. With ``Tracke
 default), a camera-confirmed detection confirms its young track at once; otherwise tracking is the same with and
 without a camera. With ``camera_skip_confirmed`` (the live mode's choice) a detection that a confirmed or coasting
 track takes (:meth:`Tracker.takers`, the association the step is about to make) is not judged: its verdict would
-change nothing in tracking, and a judgement costs about as much as the rest of the scan's perception.
+change nothing in tracking, and judging one on every scan added about two thirds to the perception CPU per scan
+(``saa bench live --camera``).
 
 Pure: numpy only, no I/O. Used by the demo and the live mode.
 """
