@@ -348,6 +348,22 @@ class PredictiveConfig(_Strict):
         "NMACs 30 -> 29 (none new), LoWC 478 -> 469, dev p95 7.85 -> 7.89 m, return p95 13.0 -> 13.1 s; 10 s: 30 "
         "(1 new), 465, 7.90 m, 13.4 s",
     )
+    pending_hover: bool = Field(
+        True,
+        description="pending_memory_s: a lost track is also kept while the place it was last seen (held there) is "
+        "still ahead, not only its extrapolation (an intruder unseen below the field of view may stop or turn back). "
+        "With lineage_radius_m (session 20, against both off; seed 7, the 691 envelope encounters): 15 -> 14 NMACs "
+        "(752 fixed, none new), LoWC 174 both, return p95 11.85 s both, dev p95 7.88 -> 7.91 m; seed 11, 400: every "
+        "figure the same. 752 needs both: a real climbing track lost below the beams, re-acquired as a pair of "
+        "detections and lost again, was forgotten 1.5 s later while still ahead; kept, its extrapolation (a stale "
+        "velocity) passed the ownship and the return descended onto the intruder, which had turned back",
+    )
+    lineage_radius_m: float = Field(
+        4.0, ge=0,
+        description="a confirmed track first seen within this distance (m) of where a lost, remembered track "
+        "extrapolates to is taken as the same intruder re-acquired: its detection count for pending_memory_min_hits "
+        "includes the lost track's (0: off)",
+    )
     pending_memory_min_hits: int = Field(
         3, ge=1, le=20,
         description="pending_memory_s only for a track with at least this many detections (1: every confirmed "

@@ -126,6 +126,7 @@ class Guidance:
         # (t_ns, position m, velocity m/s, nominal m/s, previous command m/s, actuation latency s) of the last probe
         self.last_probe: tuple | None = None  # what the predictive policy last avoided (memory, velocity fits)
         self._hits: dict[int, tuple[int, int]] = {}  # track id -> (last detection time, detections seen)
+        self._inherited: dict[int, int] = {}  # track id -> detections of the lost tracks it re-acquired
         # last estimate of each confirmed track seen and how long it is remembered, s (predictive track memory)
         self._memory: dict[int, tuple[TrackEstimate, float, int]] = {}  # id -> (last estimate, memory s, detections)
         # track id -> [(detection time ns, position estimate at it)] over PredictiveConfig.velocity_window_s
@@ -242,7 +243,9 @@ class Guidance:
         leaves the vertical field of view, and a track that drops out must not make the intruder disappear
         mid-manoeuvre. A remembered track whose closest approach (along the mission velocity) is still ahead is
         kept up to ``pending_memory_s`` after its last estimate: lost before the pass, the intruder is most likely
-        still there; with ``supersede_radius_m`` it is dropped once a fresh confirmed track lies where it
+        still there (``pending_hover``: also while the place it was last seen is ahead; ``lineage_radius_m``: a
+        track born where a lost one extrapolates to counts that one's detections as well); with
+        ``supersede_radius_m`` it is dropped once a fresh confirmed track lies where it
         extrapolates to (the intruder re-acquired under a new id). ``tracks`` come from :meth:`_counted`."""
         pc = self.cfg.predictive
 
@@ -254,13 +257,29 @@ class Guidance:
         mem_s = pc.track_memory_s
         if mem_s <= 0.0:
             return tracks
+        now_ids = {tr.track_id for tr in tracks}
+        if pc.lineage_radius_m > 0.0:
+            # A confirmed track born where a lost one extrapolates to is the same intruder re-acquired under a new
+            # id: it carries the lost one's detections for the pending memory (each copy alone may have only the
+            # pair that confirmed it, and the intruder was then forgotten while still ahead).
+            for tr in tracks:
+                if not tr.confirmed or tr.track_id in self._inherited:
+                    continue
+                n = 0
+                for i, (old, _, hits) in self._memory.items():
+                    if i in now_ids:
+                        continue
+                    at = old.position_m + old.velocity_mps * ((t_ns - old.t_ns) * 1e-9)
+                    if float(np.linalg.norm(at - tr.position_m)) <= pc.lineage_radius_m:
+                        n = max(n, hits)
+                self._inherited[tr.track_id] = n
         for tr in tracks:
             # A tentative track that vanishes is mostly clutter: remembering it only adds swerves (and, optionally,
             # a track confirmed on a single camera-confirmed detection: memory_min_hits).
-            if tr.confirmed and self._hits.get(tr.track_id, (None, 0))[1] >= pc.memory_min_hits:
+            own = self._hits.get(tr.track_id, (None, 0))[1]
+            if tr.confirmed and own >= pc.memory_min_hits:
                 self._memory[tr.track_id] = (tr, max(mem_s, pc.close_memory_s) if close(tr, pc.close_memory_range_m)
-                                             else mem_s, self._hits.get(tr.track_id, (None, 0))[1])
-        now_ids = {tr.track_id for tr in tracks}
+                                             else mem_s, own + self._inherited.get(tr.track_id, 0))
         keep = {}
         pend_s = pc.pending_memory_s
         v_path = self.mission.sample(self.tau_s)[1] if (pend_s > 0.0 and self._memory) else None
@@ -272,9 +291,13 @@ class Guidance:
             # closest approach along the mission velocity is still ahead (however far), up to pending_memory_s.
             # Only for a track with more than the pair of detections that confirms it under 2 of 15: a pair of
             # clutter points confirms too, and kept pending it held the ownship off the path for 5 s more.
+            # With pending_hover, also while the place it was last seen is still ahead: unseen (below the field of
+            # view, between beams) it may have stopped or turned back, and its stale velocity carries the copy away.
+            miss = 2.0 * self.cfg.volumes.well_clear_h_m
             if age <= m or (i not in now_ids and age <= pend_s and hits >= pc.pending_memory_min_hits
-                            and self._cpa_pending(t_ns, p, v_path, [tr], 2.0 * self.cfg.volumes.well_clear_h_m,
-                                                  horizon_s=np.inf)):
+                            and (self._cpa_pending(t_ns, p, v_path, [tr], miss, horizon_s=np.inf)
+                                 or (pc.pending_hover
+                                     and self._cpa_pending(t_ns, p, v_path, [_hovering(tr)], miss, np.inf)))):
                 keep[i] = (tr, m, hits)
         if pc.supersede_radius_m > 0.0:
             # Re-acquired under a new id: a confirmed track just updated where a lost one extrapolates to.
@@ -286,6 +309,8 @@ class Guidance:
                 if min(float(np.linalg.norm(f - at)) for f in fresh) <= pc.supersede_radius_m:
                     del keep[i]
         self._memory = keep
+        if self._inherited:
+            self._inherited = {i: n for i, n in self._inherited.items() if i in now_ids or i in keep}
         return tracks + [tr for i, (tr, _, _) in self._memory.items() if i not in now_ids]
 
     def _closing_hypotheses(self, tracks: list[TrackEstimate], p: np.ndarray) -> list[TrackEstimate]:

@@ -314,6 +314,68 @@ def test_a_track_confirmed_by_only_its_detection_pair_is_not_kept_pending_after_
     assert all(remembered_after_loss((0, 5), {"pending_memory_min_hits": 1})[11:60])
 
 
+def test_a_track_re_acquired_under_a_new_id_carries_the_lost_ones_detections_for_the_pending_memory():
+    """The in-trail intruder above, seen as two tracks on two detections each: id 1 (k = 0, 3), lost, then id 2 born
+    where id 1 extrapolates to (k = 8, 11), lost for good after k = 11. Each pair alone is forgotten after the plain
+    track memory; with lineage_radius_m id 2 counts id 1's detections too (four), so it is kept pending until its
+    closest approach. A track born 6 m from where the lost one extrapolates to is another object and inherits none."""
+    from dataclasses import replace
+
+    def kept_after_loss(radius, offset_m=0.0):
+        g = _straight_guidance({"lineage_radius_m": radius})
+        p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
+        q, u = np.array([12.0, 0.3, 10.0]), np.array([1.0, 0.0, 0.0])
+        kept = []
+        for k in range(70):
+            t = k * S // 10
+            if k <= 4:
+                tr = [replace(_track(q + u * k * 0.1, u, t), track_id=1, t_last_detection_ns=(3 if k >= 3 else 0) * S // 10)]
+            elif 8 <= k <= 11:
+                tr = [replace(_track(q + u * k * 0.1 + np.array([0, offset_m, 0]), u, t), track_id=2,
+                              t_last_detection_ns=(11 if k >= 11 else 8) * S // 10)]
+            else:
+                tr = []
+            out = g.step(t, NavState(t, p, v), tr, t)
+            v = out.velocity_enu_mps
+            p = p + v * 0.1
+            kept.append(bool(g.last_tracks))
+        return kept
+
+    on = kept_after_loss(4.0)
+    assert all(on[12:55]), on  # pending: the closest approach (passed at about k = 60 here) is still ahead
+    off = kept_after_loss(0.0)
+    assert all(off[12:25]) and not any(off[28:]), off  # the 1.5 s memory, then gone
+    far = kept_after_loss(4.0, offset_m=6.0)
+    assert not any(far[28:]), far
+
+
+def test_a_lost_track_is_kept_while_the_place_it_was_last_seen_is_still_ahead():
+    """A confirmed intruder 10 m ahead, seen for 1 s with a stale velocity of -3 m/s along the path (it is below the
+    field of view, hovering, and its estimate still says it is coming back past the ownship), then lost. Its
+    extrapolated copy passes the ownship within 2 s, which alone would end the pending memory there; with
+    pending_hover (on) it is kept until the ownship has passed the place it was last seen as well, and then let go."""
+    def run(hover):
+        g = _straight_guidance({"pending_hover": hover})
+        p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
+        q, u = np.array([10.0, 0.0, 6.5]), np.array([-3.0, 0.0, 0.0])
+        kept, xs = [], []
+        for k in range(120):
+            t = k * S // 10
+            tr = [_track(q, u, t)] if k <= 10 else []
+            out = g.step(t, NavState(t, p, v), tr, t)
+            v = out.velocity_enu_mps
+            p = p + v * 0.1
+            kept.append(bool(g.last_tracks))
+            xs.append(float(p[0]))
+        return kept, xs
+
+    kept, xs = run(True)
+    k_pass = next(k for k, x in enumerate(xs) if x > 10.0)
+    assert all(kept[11:k_pass - 5]) and not any(kept[k_pass + 10:]), (k_pass, kept)
+    kept0, _ = run(False)
+    assert not any(kept0[k_pass - 10:]), kept0
+
+
 def test_a_lost_track_is_forgotten_once_the_tracker_has_the_intruder_again_under_a_new_id():
     """A hovering intruder 10 m ahead: its first track (id 1, young, with the sideways velocity a young track's
     estimate jumps to) is deleted by the tracker after 0.4 s, and a new track (id 2) confirms on it 0.3 s later.
