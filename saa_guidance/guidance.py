@@ -95,6 +95,11 @@ class GuidanceOutput:
     hold_cause: str = ""
 
 
+def _carried(tr: TrackEstimate, t_ns: int) -> np.ndarray:
+    """Where a track's last estimate extrapolates to at ``t_ns`` at its velocity (m)."""
+    return tr.position_m + tr.velocity_mps * ((t_ns - tr.t_ns) * 1e-9)
+
+
 def _hovering(tr: TrackEstimate) -> TrackEstimate:
     """The track held at its present position (zero velocity, its position covariance only)."""
     cov = np.zeros((6, 6))
@@ -269,8 +274,7 @@ class Guidance:
                 for i, (old, _, hits) in self._memory.items():
                     if i in now_ids:
                         continue
-                    at = old.position_m + old.velocity_mps * ((t_ns - old.t_ns) * 1e-9)
-                    if float(np.linalg.norm(at - tr.position_m)) <= pc.lineage_radius_m:
+                    if float(np.linalg.norm(_carried(old, t_ns) - tr.position_m)) <= pc.lineage_radius_m:
                         n = max(n, hits)
                 self._inherited[tr.track_id] = n
         for tr in tracks:
@@ -304,8 +308,7 @@ class Guidance:
             fresh = [tr.position_m for tr in tracks if tr.confirmed and tr.t_last_detection_ns == tr.t_ns]
             lost = [i for i in keep if i not in now_ids] if fresh else []
             for i in lost:
-                tr = keep[i][0]
-                at = tr.position_m + tr.velocity_mps * ((t_ns - tr.t_ns) * 1e-9)
+                at = _carried(keep[i][0], t_ns)
                 if min(float(np.linalg.norm(f - at)) for f in fresh) <= pc.supersede_radius_m:
                     del keep[i]
         self._memory = keep
