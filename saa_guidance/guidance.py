@@ -287,6 +287,7 @@ class Guidance:
         keep = {}
         pend_s = pc.pending_memory_s
         v_path = self.mission.sample(self.tau_s)[1] if (pend_s > 0.0 and self._memory) else None
+        miss = 2.0 * self.cfg.volumes.well_clear_h_m
         for i, (tr, m, hits) in self._memory.items():
             age = (t_ns - tr.t_ns) * 1e-9
             # Lost before it was passed: an intruder that drops out between two beams while the ownship is still
@@ -297,11 +298,9 @@ class Guidance:
             # clutter points confirms too, and kept pending it held the ownship off the path for 5 s more.
             # With pending_hover, also while the place it was last seen is still ahead: unseen (below the field of
             # view, between beams) it may have stopped or turned back, and its stale velocity carries the copy away.
-            miss = 2.0 * self.cfg.volumes.well_clear_h_m
             if age <= m or (i not in now_ids and age <= pend_s and hits >= pc.pending_memory_min_hits
-                            and (self._cpa_pending(t_ns, p, v_path, [tr], miss, horizon_s=np.inf)
-                                 or (pc.pending_hover
-                                     and self._cpa_pending(t_ns, p, v_path, [_hovering(tr)], miss, np.inf)))):
+                            and self._cpa_pending(t_ns, p, v_path, [tr, _hovering(tr)] if pc.pending_hover else [tr],
+                                                  miss, horizon_s=np.inf)):
                 keep[i] = (tr, m, hits)
         if pc.supersede_radius_m > 0.0:
             # Re-acquired under a new id: a confirmed track just updated where a lost one extrapolates to.
