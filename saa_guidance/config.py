@@ -344,7 +344,8 @@ class PredictiveConfig(_Strict):
         "441, return p95 11.3 -> 14.3 s, 38 -> 155 flights not back on the path. Traced (637): a single clutter "
         "detection 3 m ahead put best effort in charge and it sped up into the head-on intruder. Only inside a "
         "45 deg cone ahead of the velocity (45 chosen encounters: the 14, neighbours, 10 of the 12): 17 and 535 "
-        "fixed, 64, 513, 521, 596, 637, 747 and 931 new",
+        "fixed, 64, 513, 521, 596, 637, 747 and 931 new; the reflex's lone detection taken as hovering (velocity 0, "
+        "sigma 0.3 or 1 m/s) instead of unknown: 3 fixed, 9 new on the same 45",
     )
     close_memory_s: float = Field(
         4.0, ge=0, le=10.0,
