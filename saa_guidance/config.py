@@ -160,8 +160,8 @@ class PredictiveConfig(_Strict):
         "cap 0.5), the inflated ranking within it: seed 7, 1000: envelope NMACs 14 -> 13 (292 fixed), LoWC 412 both, "
         "but all NMACs 212 -> 214 (354, 366, 481, 517 new, crossings outside the envelope where small differences "
         "in the classes' sampled scores, 366: 0.16 against 0.14, decided against the inflated ranking), 1.7x the "
-        "battery's time; with a dead band on the class scores or only among classes the inflated ranking ties, 292 is not "
-        "fixed; with constant-velocity futures mixed in, the same 214; not adopted",
+        "battery's time; with a dead band on the class scores or only among classes the inflated ranking ties, 292 "
+        "is not fixed; with constant-velocity futures mixed in, the same 214; not adopted",
     )
     best_effort_mean_weight: float = Field(
         0.2, ge=0,
@@ -340,8 +340,8 @@ class PredictiveConfig(_Strict):
         "150-encounter battery at 8 m it gained nothing inside the envelope (9 NMACs against 8 without) and the "
         "detection model's clutter, all within 8 m, made it swerve and re-enter avoiding during hand-backs. "
         "Session 22, 8 m, seed 7, 1000 encounters: all NMACs 212 -> 206 (25 fixed, 22 of them outside the "
-        "envelope, where one scan matters; 19 new), but envelope NMACs 14 -> 23 (17, 211, 535 fixed; 12 new), LoWC 412 -> "
-        "441, return p95 11.3 -> 14.3 s, 38 -> 155 flights not back on the path. Traced (637): a single clutter "
+        "envelope, where one scan matters; 19 new), but envelope NMACs 14 -> 23 (17, 211, 535 fixed; 12 new), LoWC "
+        "412 -> 441, return p95 11.3 -> 14.3 s, 38 -> 155 flights not back on the path. Traced (637): a single clutter "
         "detection 3 m ahead put best effort in charge and it sped up into the head-on intruder. Only inside a "
         "45 deg cone ahead of the velocity (45 chosen encounters: the 14, neighbours, 10 of the 12): 17 and 535 "
         "fixed, 64, 513, 521, 596, 637, 747 and 931 new; the reflex's lone detection taken as hovering (velocity 0, "
