@@ -9,7 +9,9 @@ import typer
 
 
 def info(
-    recording: Path = typer.Argument(..., help="A bag, ROS 2 bag folder, KITTI folder, .pcap or VectorNav file."),
+    recording: Path = typer.Argument(
+        ..., help="A bag, ROS 2 bag folder, KITTI folder, .pcap, VectorNav file or MAVLink telemetry log (.tlog)."
+    ),
     topic: list[str] = typer.Option(None, "--topic", help="Read only these topics (repeatable)."),
     count: bool = typer.Option(True, "--count/--no-count", help="Read every record to count and check stamps."),
 ) -> None:
@@ -22,6 +24,9 @@ def info(
     from hw import open_recording, record_kind
 
     console = Console()
+    if recording.suffix.lower() == ".tlog":
+        _tlog_info(console, recording, topic)
+        return
     with open_recording(recording, topics=topic or None) as rec:
         table = Table(title=str(recording))
         for col in ("stream", "kind", "type", "messages"):
@@ -40,6 +45,33 @@ def info(
         span = 0.0 if first is None else (last - first) / 1e9
         console.print(", ".join(f"{k}: {n}" for k, n in sorted(kinds.items())) or "no records", f"over {span:.3f} s")
         console.print(f"skipped: {rec.skipped.summary()}")
+
+
+def _tlog_info(console, path: Path, types: list[str] | None) -> None:
+    """A telemetry log's messages by source (system/component) and type, its span and what was skipped."""
+    from collections import Counter
+
+    from rich.table import Table
+
+    from hw.mavlink import read_tlog
+    from hw.recording import SkipCounter
+
+    skipped = SkipCounter()
+    counts: Counter[tuple[int, int, str]] = Counter()
+    first = last = None
+    for m in read_tlog(path, types=list(types) if types else None, skipped=skipped):
+        counts[(*m.src, m.type)] += 1
+        first = m.t_ns if first is None else first
+        last = m.t_ns
+    table = Table(title=str(path))
+    for col in ("source (system/component)", "message", "messages"):
+        table.add_column(col)
+    for (sysid, compid, kind), n in sorted(counts.items()):
+        table.add_row(f"{sysid}/{compid}", kind, str(n))
+    console.print(table)
+    span = 0.0 if first is None else (last - first) / 1e9
+    console.print(f"{sum(counts.values())} MAVLink messages over {span:.3f} s (logger time)")
+    console.print(f"skipped: {skipped.summary()}")
 
 
 config_app = typer.Typer(name="config", help="The configuration tree (rig, nav, perception, tracker, guidance, live).",

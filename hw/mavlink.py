@@ -32,6 +32,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from hw.errors import ConfigError, ReaderError, SaaError
+from hw.recording import SkipCounter
 
 __all__ = [
     "ARDUCOPTER_MODES",
@@ -370,26 +371,92 @@ class TlogMessage:
         return (self.msg.get_srcSystem(), self.msg.get_srcComponent())
 
 
-def read_tlog(path: str | Path, types: list[str] | None = None) -> Iterator[TlogMessage]:
-    """Yield the messages of a MAVLink ``.tlog`` (each preceded by 8-byte big-endian unix microseconds)."""
+TLOG_STAMP_GAP_S = 5.0  # the longest step between two logger stamps that needs no confirmation by the next ones
+TLOG_STAMP_VOTES = 4  # messages after each one that vote on its stamp
+
+
+def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCounter | None = None
+              ) -> Iterator[TlogMessage]:
+    """Yield the messages of a MAVLink ``.tlog`` (each preceded by 8-byte big-endian unix microseconds).
+
+    Damage is skipped and counted in ``skipped`` (stream ``tlog``): bytes that do not frame a message with a good
+    checksum, messages of an id pymavlink does not know (their checksum cannot be checked), and messages whose logger
+    stamp is out of sequence. The 8-byte stamp carries no checksum, so a damaged one is told by its neighbours (the
+    last kept stamp and the next ``TLOG_STAMP_VOTES``): a stamp is kept when it follows the last kept one within
+    ``TLOG_STAMP_GAP_S`` and most of the next ones are not before it, or when most of the next ones follow it within
+    that gap (a gap in the logging, or the first message). A logger clock that steps back for good cannot be put in
+    order and raises :class:`ReaderError` naming the message. Yielded stamps never decrease.
+    """
     mavutil = _mavutil()
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"tlog not found: {p}")
     if p.stat().st_size and p.stat().st_size < 8 + 8:
         raise ReaderError(f"{p}: too short for a MAVLink tlog ({p.stat().st_size} bytes)")
+    skipped = SkipCounter() if skipped is None else skipped
     try:
-        conn = mavutil.mavlink_connection(str(p), robust_parsing=True)
+        # The sequential parser (mavlink_connection would pick the mmap indexer, which fails on some damage).
+        conn = mavutil.mavlogfile(str(p), robust_parsing=True)
     except Exception as err:  # pymavlink raises bare exceptions for unreadable files
         raise ReaderError(f"{p}: cannot open as a MAVLink tlog: {err}") from err
-    try:
+    gap_ns = int(TLOG_STAMP_GAP_S * 1e9)
+    anchor: list[float] = []  # the last sane logger stamp (s), for pymavlink's own resynchronisation
+
+    def agree(earlier: int, later: int) -> bool:
+        return 0 <= later - earlier <= gap_ns
+
+    def messages() -> Iterator[TlogMessage]:
         while True:
             msg = conn.recv_match(type=types)
             if msg is None:
                 return
-            if msg.get_type() == "BAD_DATA":
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                skipped.skip("tlog", "bad checksum or framing")
                 continue
+            if kind.startswith("UNKNOWN_"):
+                skipped.skip("tlog", "unknown message ids (checksum not checkable)")
+                continue
+            if not anchor or abs(msg._timestamp - anchor[0]) <= 86400.0:
+                anchor[:] = [msg._timestamp]
+            else:
+                # A damaged stamp days away: pymavlink would take it as the reference for finding the next stamp
+                # after bad bytes, and then skip the whole rest of the file looking for one near it.
+                conn._last_timestamp = anchor[0]
             yield TlogMessage(int(round(msg._timestamp * 1e9)), msg)
+
+    try:
+        window: list[TlogMessage] = []
+        last: int | None = None
+        n = 0  # messages decided so far
+        source = messages()
+        done = False
+        while True:
+            while not done and len(window) < TLOG_STAMP_VOTES + 1:
+                nxt = next(source, None)
+                if nxt is None:
+                    done = True
+                else:
+                    window.append(nxt)
+            if not window:
+                return
+            m, after = window[0], window[1:]
+            n += 1
+            t = m.t_ns
+            # kept when it follows the last kept stamp within the gap and most of the next ones are not before it,
+            # or when most of the next ones follow it within the gap (a logging gap; the first message)
+            in_order = 2 * sum(a.t_ns >= t for a in after) >= len(after)
+            from_last = last is not None and agree(last, t) and in_order
+            to_next = bool(after) and 2 * sum(agree(t, a.t_ns) for a in after) > len(after)
+            if not from_last and not (to_next and (last is None or t >= last)):
+                if to_next and all(a.t_ns < last for a in after):
+                    raise ReaderError(f"{p}: the logger clock steps back by {(last - t) * 1e-9:.3f} s at message {n} "
+                                      "(the following stamps agree with it), so the rest cannot be put in time order")
+                skipped.skip("tlog", "logger stamps out of sequence")
+            else:
+                last = m.t_ns
+                yield m
+            window.pop(0)
     finally:
         conn.close()
 
@@ -407,9 +474,10 @@ class TlogReader:
             raise FileNotFoundError(f"tlog not found: {self.path}")
         self.decoder = TelemetryDecoder(autopilot_sysid, autopilot_compid)
         self.n_messages = 0
+        self.skipped = SkipCounter()  # damaged messages (read_tlog)
 
     def __iter__(self) -> Iterator[Telemetry]:
-        for m in read_tlog(self.path):
+        for m in read_tlog(self.path, skipped=self.skipped):
             self.n_messages += 1
             rec = self.decoder.decode(m.msg, m.t_ns)
             if rec is not None:

@@ -58,6 +58,27 @@ def test_info_wrong_file_types_name_the_file_and_format(tmp_path, monkeypatch, c
     )
 
 
+def test_info_on_a_telemetry_log_lists_its_messages_and_what_was_skipped(tmp_path, monkeypatch, capsys):
+    from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+    m = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    out = bytearray()
+    for k in range(30):
+        t = 1.7e9 + 0.1 * k + (5e5 if k == 12 else 0.0)  # one damaged logger stamp
+        out += int(round(t * 1e6)).to_bytes(8, "big") + mav2.MAVLink_heartbeat_message(2, 3, 81, 4, 3, 3).pack(m)
+        if k == 20:
+            out += bytes(8) + b"\xfd\x09\x00\x00\x07\x01\x01\x00\x00\x00" + bytes(11)  # a frame with a bad CRC
+    log = tmp_path / "flight.tlog"
+    log.write_bytes(bytes(out))
+    code, text, err = run_saa(monkeypatch, capsys, "info", log)
+    assert code == 0, err
+    assert "HEARTBEAT" in text and "29 MAVLink messages over 2.900 s" in text
+    assert "1 logger stamps out of sequence" in text and "bad checksum or framing" in text
+    tiny = tmp_path / "tiny.tlog"
+    tiny.write_bytes(b"abc")
+    assert one_error(monkeypatch, capsys, "info", tiny) == f"saa: error: {tiny}: too short for a MAVLink tlog (3 bytes)"
+
+
 def test_info_bag_folder_with_broken_metadata_is_one_line(tmp_path, monkeypatch, capsys):
     bag = tmp_path / "b"
     bag.mkdir()

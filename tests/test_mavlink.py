@@ -135,6 +135,61 @@ def test_reader_rejects_a_non_tlog(tmp_path):
         TlogReader(tmp_path / "none.tlog")
 
 
+def _write_tlog(path, stamps_s, junk_after=None):
+    """A tlog of heartbeats (system 1, component 1) at the given logger stamps (unix s); ``junk_after``: index of
+    a message followed by bytes that frame nothing."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+    m = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    out = bytearray()
+    for i, t in enumerate(stamps_s):
+        hb = mav2.MAVLink_heartbeat_message(2, 3, 81, 4, 3, 3)
+        out += int(round(t * 1e6)).to_bytes(8, "big") + hb.pack(m)
+        if junk_after == i:
+            out += int(round(t * 1e6)).to_bytes(8, "big") + b"\xfd\x09\x00\x00\x07\x01\x01\x00\x00\x00" + bytes(11)
+    path.write_bytes(bytes(out))
+    return path
+
+
+def test_tlog_reader_counts_damage_and_keeps_its_stamps_in_order(tmp_path):
+    from hw.errors import ReaderError
+    from hw.recording import SkipCounter
+
+    t0 = 1.7e9
+    good = [t0 + 0.1 * k for k in range(40)]
+
+    def read(stamps, **kw):
+        sk = SkipCounter()
+        got = [m.t_ns * 1e-9 - t0 for m in read_tlog(_write_tlog(tmp_path / "x.tlog", stamps, **kw), skipped=sk)]
+        return np.round(got, 3), sk
+
+    got, sk = read(good)
+    assert len(got) == 40 and not sk
+    # a damaged stamp (the 8 bytes carry no checksum): far ahead, a little ahead, behind, and the very first one
+    for k, wrong in ((10, 1e6), (10, 3.0), (10, -3.0), (0, -2e4), (0, 4.0), (39, 60.0)):
+        stamps = list(good)
+        stamps[k] = good[k] + wrong
+        got, sk = read(stamps)
+        assert len(got) == 39 and np.all(np.diff(got) > 0), (k, wrong)
+        assert sk == {("tlog", "logger stamps out of sequence"): 1}
+        assert round(good[k] - t0, 3) not in got
+    # a gap in the logging that the following stamps confirm is kept, and so is a stamp exactly repeated
+    got, sk = read(good[:20] + [t + 30.0 for t in good[20:]])
+    assert len(got) == 40 and not sk and got[20] - got[19] == pytest.approx(30.1)
+    # bytes that frame no message are counted
+    got, sk = read(good, junk_after=5)
+    assert len(got) == 40 and sk[("tlog", "bad checksum or framing")] >= 1
+    # a stamp days off followed by bad bytes: pymavlink alone then searches the rest of the file for a stamp near
+    # the damaged one and yields nothing more; the reader keeps its reference sane and reads on to the end
+    stamps = list(good)
+    stamps[10] = good[10] + 1e6
+    got, sk = read(stamps, junk_after=10)
+    assert len(got) == 39 and got[-1] == pytest.approx(3.9) and sk[("tlog", "logger stamps out of sequence")] == 1
+    # the logger's clock stepping back for good: one clear error naming the message
+    with pytest.raises(ReaderError, match=r"logger clock steps back by 3\.\d{3} s at message 21 "):
+        read(good[:20] + [t - 4.0 for t in good[20:]])
+
+
 # ------------------------------------------------------------------------------------------- against the simulator
 def _pump(link: MavlinkLink, seconds: float, fn=None) -> None:
     t_end = time.monotonic() + seconds
