@@ -16,6 +16,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from hw.errors import ReaderError
 from hw.recording import SkipCounter
 
@@ -62,12 +64,32 @@ def _ipv4_udp(frame: bytes, start: int, skipped: SkipCounter, stream: str):
     if ihl < 20 or len(frame) < u + 8 or total_len < ihl + 8:
         skipped.skip(stream, "truncated packets")
         return None
+    # (a zero checksum field is left unfilled, as capture tools and checksum offload do: not checked)
+    if frame[start + 10 : start + 12] != b"\x00\x00" and _ones_complement_sum(frame[start : start + ihl]) != 0xFFFF:
+        skipped.skip(stream, "bad IPv4 header checksums")
+        return None
     sport, dport, ulen = struct.unpack_from(">HHH", frame, u)
     end = u + ulen
     if ulen < 8 or end > len(frame) or end > start + total_len:
         skipped.skip(stream, "truncated packets")
         return None
+    ucsum = int.from_bytes(frame[u + 6 : u + 8], "big")
+    if ucsum:  # 0: the sender computed none (Velodyne data packets); else it must verify over the pseudo-header
+        pseudo = bytes(frame[start + 12 : start + 20]) + b"\x00\x11" + ulen.to_bytes(2, "big")
+        if _ones_complement_sum(pseudo + bytes(frame[u:end])) != 0xFFFF:
+            skipped.skip(stream, "bad UDP checksums")
+            return None
     return sport, dport, bytes(frame[u + 8 : end])
+
+
+def _ones_complement_sum(data: bytes) -> int:
+    """The 16-bit one's-complement sum of ``data`` (RFC 1071); 0xFFFF over a header with its checksum means good."""
+    if len(data) % 2:
+        data = bytes(data) + b"\x00"
+    s = int(np.frombuffer(data, dtype=">u2").sum(dtype=np.uint64))
+    while s >> 16:
+        s = (s & 0xFFFF) + (s >> 16)
+    return s
 
 
 def _network_start(link: int, frame: bytes) -> int | None:
@@ -106,9 +128,10 @@ def _udp_from_frame(link, frame, t_ns, offset, skipped, stream) -> UdpDatagram |
 def iter_udp(path: Path, skipped: SkipCounter, stream: str = "pcap") -> Iterator[UdpDatagram]:
     """Yield every UDP/IPv4 datagram of a pcap or pcapng file in file order.
 
-    Damage confined to one frame is counted in ``skipped`` under ``stream``; a file cut short inside its last
-    record is counted as "truncated records" (everything before it is good). A corrupt header that makes the rest
-    unreadable raises :class:`ReaderError` naming the file and the byte offset.
+    Damage confined to one frame is counted in ``skipped`` under ``stream`` (bad IPv4 header and UDP checksums
+    included, where the sender filled them in: Velodyne data packets carry no UDP checksum); a file cut short
+    inside its last record is counted as "truncated records" (everything before it is good). A corrupt header that
+    makes the rest unreadable raises :class:`ReaderError` naming the file and the byte offset.
     """
     path = Path(path)
     with path.open("rb") as f:

@@ -468,6 +468,37 @@ def test_pcapng_and_linux_cooked_decode_like_pcap(tmp_path):
             np.testing.assert_array_equal(a.point_t_ns, b.point_t_ns)
 
 
+def test_checksummed_frames_are_verified_and_damaged_ones_counted(tmp_path):
+    # Velodyne data packets carry no UDP checksum (0); other senders (the HDL-32E's position packets) do, and every
+    # IPv4 header does. A frame whose checksums fail is counted and skipped; the good ones around it are kept.
+    from hw.pcap import _ones_complement_sum, iter_udp
+
+    def checksummed(payload: bytes) -> bytes:
+        frame = bytearray(_udp_frame(payload))
+        ip, u = 14, 34
+        frame[ip + 10 : ip + 12] = (0xFFFF - _ones_complement_sum(bytes(frame[ip:u]))).to_bytes(2, "big")
+        pseudo = bytes(frame[ip + 12 : ip + 20]) + b"\x00\x11" + (8 + len(payload)).to_bytes(2, "big")
+        frame[u + 6 : u + 8] = (0xFFFF - _ones_complement_sum(pseudo + bytes(frame[u:]))).to_bytes(2, "big")
+        return bytes(frame)
+
+    good = [checksummed(bytes([k]) * 512) for k in range(4)]
+    bad_payload = bytearray(good[1])
+    bad_payload[100] ^= 0x40
+    bad_header = bytearray(good[2])
+    bad_header[14 + 8] ^= 0x01  # the TTL: still a sane UDP/IPv4 packet, but its header checksum fails
+    out = bytearray(struct.pack("<IHHiIII", 0xA1B2C3D4, 2, 4, 0, 0, 65535, 1))
+    for k, frame in enumerate([good[0], bytes(bad_payload), bytes(bad_header), good[3]]):
+        out += struct.pack("<IIII", 1_700_000_000 + k, 0, len(frame), len(frame)) + frame
+    path = tmp_path / "sums.pcap"
+    path.write_bytes(bytes(out))
+    skipped = SkipCounter()
+    got = [d.payload for d in iter_udp(path, skipped)]
+    assert got == [bytes([0]) * 512, bytes([3]) * 512]
+    assert skipped == {("pcap", "bad UDP checksums"): 1, ("pcap", "bad IPv4 header checksums"): 1}
+    skipped = SkipCounter()
+    assert len(list(iter_udp(write_pcap(tmp_path / "zero.pcap", [(0, b"x" * 64)]), skipped))) == 1 and not skipped
+
+
 def test_truncated_and_corrupt_captures(tmp_path):
     pk = encode_vlp16_packets(_synthetic_scan(1.2))
     path = write_pcap(tmp_path / "ok.pcap", pk)
