@@ -345,7 +345,11 @@ class PredictiveConfig(_Strict):
         "detection 3 m ahead put best effort in charge and it sped up into the head-on intruder. Only inside a "
         "45 deg cone ahead of the velocity (45 chosen encounters: the 14, neighbours, 10 of the 12): 17 and 535 "
         "fixed, 64, 513, 521, 596, 637, 747 and 931 new; the reflex's lone detection taken as hovering (velocity 0, "
-        "sigma 0.3 or 1 m/s) instead of unknown: 3 fixed, 9 new on the same 45",
+        "sigma 0.3 or 1 m/s) instead of unknown: 3 fixed, 9 new on the same 45. Session 23, the lone detection "
+        "avoided only on the scan that made it (an avoidance begun on it alone ended, with no hand-back, when the next "
+        "scan did not detect it again) at 30 m, i.e. every first detection; seed 7, 1000: envelope NMACs 14 -> 16 "
+        "(201, 217, 747 new; 292 fixed), all 212 -> 215, LoWC 412 -> 419, return p95 11.3 -> 11.6 s: one scan "
+        "sooner on a track with no measured velocity buys almost no lateral motion (encounter 8: -0.13 m/s at first)",
     )
     close_memory_s: float = Field(
         4.0, ge=0, le=10.0,
