@@ -44,19 +44,14 @@ def saa_eval(
     from tqdm import tqdm
 
     from eval import encounters as enc
-    from eval.config_files import validation_text
+    from eval.config_files import read_yaml_mapping, validation_text
     from hw.errors import ConfigError
     from saa_guidance.config import GuidanceConfig
 
     console = Console()
     raw = {}
     if config is not None:
-        if not config.is_file():
-            raise FileNotFoundError(f"config file not found: {config}")
-        try:
-            raw = yaml.safe_load(config.read_text()) or {}
-        except yaml.YAMLError as err:
-            raise ConfigError(f"{config}: not valid YAML ({err})") from err
+        raw = read_yaml_mapping(config, "config")
         unknown = set(raw) - {"guidance", "encounters"}
         if unknown:
             raise ConfigError(f"{config}: unknown section(s) {sorted(unknown)} (expected guidance, encounters)")

@@ -438,6 +438,14 @@ def test_saa_eval_rejects_a_bad_config_before_flying(tmp_path):
     res = CliRunner().invoke(app, ["saa-eval", "--encounters", "2", "--out", str(tmp_path / "o"), "--sensing", "laser"])
     assert isinstance(res.exception, ConfigError)
     assert str(res.exception) == "defaults: encounters: sensing: Input should be 'detection_model' or 'lidar'"
+    # broken YAML and a top level that is not a mapping: one line each, as every other config file
+    for text, msg in (("guidance: [\n", "not valid YAML at line 2, column 1: expected the node content"),
+                      ("- guidance\n", "expected a mapping of config fields at the top level, got a list")):
+        cfg.write_text(text)
+        res = CliRunner().invoke(app, ["saa-eval", "--encounters", "2", "--out", str(tmp_path / "o"), "--config",
+                                       str(cfg)])
+        assert isinstance(res.exception, ConfigError) and msg in str(res.exception)
+        assert "\n" not in str(res.exception)
     assert not (tmp_path / "o").exists()
 
 
