@@ -83,12 +83,19 @@ def localize(
     from rich.console import Console
     from tqdm import tqdm
 
+    from eval.eval_traj import require_streams
     from hw import open_recording
+    from hw.errors import ConfigError
     from hw.records import LidarScan
     from saa_nav import Localizer
+    from saa_nav.localizer import MODES
 
+    if mode not in MODES:
+        raise ConfigError(f"--mode: expected one of {', '.join(MODES)}, got {mode!r}")
     console = Console()
     with open_recording(recording) as rec:
+        require_streams(rec, recording, ("lidar",) if mode == "lidar_only" else ("lidar", "imu"),
+                        f"the {mode} localizer")
         cfg = _nav_config(config, rec)
         loc = Localizer(cfg, mode=mode)
         by_kind: dict[str, list] = {"scan": [], "imu": [], "keyframe": []}
@@ -142,12 +149,14 @@ def bench_nav(
     from rich.table import Table
     from tqdm import tqdm
 
+    from eval.eval_traj import require_streams
     from hw import open_recording
     from hw.records import LidarScan, PoseStamped
     from saa_nav import Localizer
 
     console = Console()
     with open_recording(recording) as rec:
+        require_streams(rec, recording, ("lidar", "imu"), "bench nav")
         cfg = _nav_config(config, rec)
         locs = {"fused": Localizer(cfg, "fused"), "kiss_icp_only": Localizer(cfg, "lidar_only")}
         lat = {k: [] for k in locs}

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -142,6 +142,18 @@ def _nav_config_for(rec, nav_cfg):
     return nav_cfg.with_extrinsics(T_body_lidar=T)
 
 
+def require_streams(rec, path, needed: Sequence[str] = ("lidar", "imu"), who: str = "the localizer") -> None:
+    """Raise :class:`EvalError` naming the recording and the streams it has when one of ``needed`` is missing."""
+    kinds = rec.kinds()
+    missing = [k for k in needed if k not in kinds]
+    if missing:
+        listing = ", ".join(f"{s.name} ({s.kind})" for s in rec.streams()) or "none"
+        raise EvalError(
+            f"{path}: no {' and no '.join(m.upper() for m in missing)} stream; "
+            f"{who} needs {' and '.join(k.upper() for k in needed)} (streams found: {listing})"
+        )
+
+
 def run_localizers(
     path: str | Path,
     nav_cfg,
@@ -159,14 +171,7 @@ def run_localizers(
 
     out = RunResult(recording=str(path))
     with open_recording(path, topics=topics) as rec:
-        kinds = rec.kinds()
-        missing = [k for k in ("lidar", "imu") if k not in kinds]
-        if missing:
-            listing = ", ".join(f"{s.name} ({s.kind})" for s in rec.streams()) or "none"
-            raise EvalError(
-                f"{path}: no {' and no '.join(m.upper() for m in missing)} stream; "
-                f"the localizer needs LIDAR and IMU (streams found: {listing})"
-            )
+        require_streams(rec, path, ("lidar", "imu"))
         out.streams = rec.streams()
         cfg = _nav_config_for(rec, nav_cfg)
         out.nav_config = cfg

@@ -234,6 +234,24 @@ def test_eval_traj_options_checked_before_work(tmp_path, monkeypatch, capsys):
     assert line.startswith(f"saa: error: {bad}: not valid YAML")
 
 
+def test_localize_without_the_streams_it_needs_writes_nothing(shared_data, tmp_path, monkeypatch, capsys):
+    # before: "0 scan states -> out.tum" and an empty trajectory file, as if the recording had been localized
+    bag = shared_data / "ros_bags" / "husky_imu_gps.bag"
+    if not bag.is_file():
+        pytest.skip("shared data: ros_bags/husky_imu_gps.bag not present")
+    out = tmp_path / "out.tum"
+    line = one_error(monkeypatch, capsys, "localize", bag, "--out", out)
+    assert line.startswith(f"saa: error: {bag}: no LIDAR stream; the fused localizer needs LIDAR and IMU")
+    assert "/imu/data (imu)" in line
+    line = one_error(monkeypatch, capsys, "localize", bag, "--out", out, "--mode", "lidar_only")
+    assert "no LIDAR stream; the lidar_only localizer needs LIDAR (streams" in line
+    assert one_error(monkeypatch, capsys, "localize", bag, "--out", out, "--mode", "icp") == (
+        "saa: error: --mode: expected one of fused, lidar_only, got 'icp'"
+    )
+    assert "no LIDAR stream; bench nav needs LIDAR and IMU" in one_error(monkeypatch, capsys, "bench", "nav", bag)
+    assert not out.exists()
+
+
 # ---------------------------------------------------------------------------------------------- perception
 def test_project_lidar_and_calib_options(tmp_path, monkeypatch, capsys):
     f = tmp_path / "x"
