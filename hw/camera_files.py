@@ -109,8 +109,11 @@ def read_pcd(path) -> PcdCloud:
     kind = header["DATA"][0].lower()
     try:
         if kind == "ascii":
-            text = raw[pos:].decode("ascii")
-            arr = np.loadtxt(text.splitlines(), dtype=np.float64, ndmin=2) if n else np.zeros((0, len(fields)))
+            lines = raw[pos:].decode("ascii").splitlines()
+            try:
+                arr = np.loadtxt(lines, dtype=np.float64, ndmin=2) if n else np.zeros((0, len(fields)))
+            except ValueError:
+                raise ReaderError(_pcd_ascii_problem(p, lines, n, len(fields))) from None
             if arr.shape != (n, len(fields)):
                 raise ReaderError(f"{p}: PCD says {n} points of {len(fields)} fields, data holds {arr.shape}")
             cols = {f: arr[:, i] for i, f in enumerate(fields)}
@@ -128,6 +131,23 @@ def read_pcd(path) -> PcdCloud:
     ok = np.isfinite(xyz).all(axis=1)
     inten = cols.get("intensity")
     return PcdCloud(xyz[ok], None if inten is None else inten[ok].astype(np.float32), int(n - ok.sum()))
+
+
+def _pcd_ascii_problem(p: Path, lines: list[str], n: int, n_fields: int) -> str:
+    """The first data row of an ASCII PCD that is not ``n_fields`` numbers, as one line naming it."""
+    rows = [ln for ln in lines if ln.strip()]
+    for k, ln in enumerate(rows):
+        vals = ln.split()
+        if len(vals) != n_fields:
+            cut = " (the file is cut short)" if k == len(rows) - 1 else ""
+            return (f"{p}: PCD ascii point {k + 1} of the {n} the header declares has {len(vals)} of {n_fields} "
+                    f"fields{cut}")
+        for v in vals:
+            try:
+                float(v)
+            except ValueError:
+                return f"{p}: PCD ascii point {k + 1}: {v!r} is not a number"
+    return f"{p}: malformed PCD ascii data"
 
 
 def write_ply(path, points_xyz: np.ndarray, colors_rgb: np.ndarray | None = None) -> Path:

@@ -294,6 +294,15 @@ def test_pcd_with_nan_points_is_counted_and_truncated_pcd_named(tmp_path):
     (tmp_path / "b.pcd").write_text(head + "1 2 3\n")
     with pytest.raises(ReaderError, match=r"b.pcd: PCD says 3 points of 3 fields, data holds"):
         read_pcd(tmp_path / "b.pcd")
+    # cut short inside a row, or a field that is not a number: the point is named (before: numpy's loadtxt text,
+    # "the number of columns changed from 3 to 2 at row 2; use `usecols` to select a subset")
+    (tmp_path / "c.pcd").write_text(head + "1 2 3\n4 5")
+    with pytest.raises(ReaderError, match=r"c.pcd: PCD ascii point 2 of the 3 the header declares has 2 of 3 "
+                                          r"fields \(the file is cut short\)$"):
+        read_pcd(tmp_path / "c.pcd")
+    (tmp_path / "d.pcd").write_text(head + "1 2 3\n4 5 x6\n7 8 9\n")
+    with pytest.raises(ReaderError, match=r"d.pcd: PCD ascii point 2: 'x6' is not a number$"):
+        read_pcd(tmp_path / "d.pcd")
 
 
 def test_intrinsics_fields_are_plain_and_checked(tmp_path):
