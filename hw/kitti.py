@@ -148,13 +148,43 @@ def _need(path: Path, what: str) -> Path:
     return path
 
 
-def _loadtxt(path: Path, what: str, **kw) -> np.ndarray:
+def _loadtxt(path: Path, what: str, n_cols: int | None = None, skipped=None, stream: str = "", **kw) -> np.ndarray:
+    """A whitespace- (or ``delimiter``-) separated table of numbers. A row that is not ``n_cols`` numbers (a line
+    cut short, a damaged field, NaN or inf) is counted in ``skipped`` under ``stream`` and dropped when ``skipped``
+    is given (sample streams: IMU, GPS); otherwise (tables whose rows must line up: poses, times) it is an error
+    naming the line."""
     _need(path, what)
     try:
         arr = np.loadtxt(path, dtype=np.float64, ndmin=2, **kw)
-    except ValueError as err:
-        raise ReaderError(f"{path}: cannot parse {what}: {err}") from err
-    return arr
+        if n_cols is None or (arr.shape[1] == n_cols and (skipped is None or np.isfinite(arr).all())):
+            return arr
+    except ValueError:
+        pass
+    # The slow path, only for a file with a bad row: find it, and drop (count) it where that is allowed.
+    skip, delim = int(kw.get("skiprows", 0)), kw.get("delimiter")
+    try:
+        lines = path.read_text().splitlines()
+    except UnicodeDecodeError as err:
+        raise ReaderError(f"{path}: cannot parse {what}: byte {err.start} is not UTF-8 text") from None
+    rows, width = [], n_cols
+    for no, line in enumerate(lines[skip:], start=skip + 1):
+        if not line.strip():
+            continue
+        try:
+            row = [float(v) for v in line.split(delim)]
+        except ValueError:
+            row = None
+        if row is not None and width is None:
+            width = len(row)
+        if row is None or len(row) != width or not all(np.isfinite(row)):
+            if skipped is None:
+                raise ReaderError(f"{path}: cannot parse {what}: line {no} is not {width} numbers: {line[:60]!r}")
+            skipped.skip(stream, "malformed rows")
+            continue
+        rows.append(row)
+    if not rows:
+        raise ReaderError(f"{path}: cannot parse {what}: no row of {width} numbers")
+    return np.asarray(rows, dtype=np.float64)
 
 
 def _read_calib(path: Path) -> dict[str, np.ndarray]:
@@ -412,7 +442,7 @@ class KittiRecording(Recording):
         if meta is not None:
             self.imu_noise = kitti_imu_noise(meta)
             self.imu_metadata = meta
-        imu = _loadtxt(p / SHARED_IMU, "IMU", skiprows=1)
+        imu = _loadtxt(p / SHARED_IMU, "IMU", 8, self.skipped, SHARED_IMU, skiprows=1)
         if imu.shape[1] != 8:
             raise ReaderError(f"{p / SHARED_IMU}: expected 8 columns (time dt ax ay az wx wy wz), got {imu.shape[1]}")
         if self._want("imu"):
@@ -421,7 +451,7 @@ class KittiRecording(Recording):
 
         gps_path = p / SHARED_GPS
         if gps_path.exists() and self._want("gnss"):
-            gps = _loadtxt(gps_path, "GPS", skiprows=1, delimiter=",")
+            gps = _loadtxt(gps_path, "GPS", 4, self.skipped, SHARED_GPS, skiprows=1, delimiter=",")
             if gps.shape[1] != 4:
                 raise ReaderError(f"{gps_path}: expected 4 columns (Time,X,Y,Z), got {gps.shape[1]}")
             import pymap3d

@@ -258,8 +258,25 @@ def test_missing_and_bad_files_name_the_file(tmp_path):
         kinds = [type(r).__name__ for r in rec]
         assert rec.skipped[("velodyne_first10", "truncated .bin scans (size not a multiple of 16 bytes)")] == 1
     assert kinds.count("LidarScan") == 1 and kinds.count("PoseStamped") == 2 and kinds.count("ImuSample") == 2
+    # a damaged IMU row (cut short, a bad field, NaN) is one sample: counted and dropped, the others kept
+    imu_head = "Time dt accelX accelY accelZ omegaX omegaY omegaZ\n"
+    (d / "KittiEquivBiasedImu.txt").write_text(
+        imu_head + "1.0 0.01 0 0 9.8 0 0 0\n1.01 0.01 0 0\n1.02 0.01 0 0 9.8 0 0x 0\n1.03 0.01 0 0 nan 0 0 0\n"
+        "1.04 0.01 0 0 9.8 0 0 0\n"
+    )
+    with KittiRecording(d, truth_t0_s=1.0) as rec:
+        imu = [r.t_ns for r in rec if isinstance(r, ImuSample)]
+        assert rec.skipped[("KittiEquivBiasedImu.txt", "malformed rows")] == 3
+    assert imu == [1_000_000_000, 1_040_000_000]
     (d / "KittiEquivBiasedImu.txt").write_text("Time dt\n1.0 oops\n")
-    with pytest.raises(ReaderError, match="KittiEquivBiasedImu.txt: cannot parse IMU"):
+    with pytest.raises(ReaderError, match="KittiEquivBiasedImu.txt: cannot parse IMU: no row of 8 numbers"):
+        open_recording(d)
+    # the truth rows must line up with the times: a damaged one is an error naming its line
+    rows = _pose_rows(2)
+    (d / "KITTI_00_gt_poses_evo.txt").write_text(" ".join(map(str, rows[0])) + "\n1 0 0 0 0 1\n")
+    (d / "KittiEquivBiasedImu.txt").write_text(imu_head + "1.0 0.01 0 0 9.8 0 0 0\n")
+    with pytest.raises(ReaderError, match=r"gt_poses_evo.txt: cannot parse ground-truth poses: line 2 is not 12 "
+                                          r"numbers: '1 0 0 0 0 1'"):
         open_recording(d)
     with pytest.raises(ReaderError, match="neither a ROS 2 bag"):
         open_recording(tmp_path / "k" / "velodyne_first10")
