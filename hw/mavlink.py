@@ -371,7 +371,7 @@ class TlogMessage:
         return (self.msg.get_srcSystem(), self.msg.get_srcComponent())
 
 
-TLOG_STAMP_GAP_S = 5.0  # the longest step between two logger stamps that needs no confirmation by the next ones
+TLOG_STAMP_GAP_S = 5.0  # the longest step of the first and last logger stamps that needs no confirmation
 TLOG_STAMP_VOTES = 4  # messages after each one that vote on its stamp
 
 
@@ -382,10 +382,12 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
     Damage is skipped and counted in ``skipped`` (stream ``tlog``): bytes that do not frame a message with a good
     checksum, messages of an id pymavlink does not know (their checksum cannot be checked), and messages whose logger
     stamp is out of sequence. The 8-byte stamp carries no checksum, so a damaged one is told by its neighbours (the
-    last kept stamp and the next ``TLOG_STAMP_VOTES``): a stamp is kept when it follows the last kept one within
-    ``TLOG_STAMP_GAP_S`` and most of the next ones are not before it, or when most of the next ones follow it within
-    that gap (a gap in the logging, or the first message). A logger clock that steps back for good cannot be put in
-    order and raises :class:`ReaderError` naming the message. Yielded stamps never decrease.
+    last kept stamp and the next ``TLOG_STAMP_VOTES``): a stamp is kept when it is not before the last kept one and
+    most of the next ones are not before it (so a gap in the logging is kept, and a stamp thrown ahead is not); the
+    first one when the next ones follow it with no gap of more than ``TLOG_STAMP_GAP_S`` beyond their own span; the
+    last one when its step is at most that or three times the step before it. A logger clock that steps back for
+    good (most of the next stamps confirm it) cannot be put in order and raises :class:`ReaderError` naming the
+    message. Yielded stamps never decrease.
     """
     mavutil = _mavutil()
     p = Path(path)
@@ -400,10 +402,8 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
     except Exception as err:  # pymavlink raises bare exceptions for unreadable files
         raise ReaderError(f"{p}: cannot open as a MAVLink tlog: {err}") from err
     gap_ns = int(TLOG_STAMP_GAP_S * 1e9)
+    step = 0  # the last step between two kept stamps, ns
     anchor: list[float] = []  # the last sane logger stamp (s), for pymavlink's own resynchronisation
-
-    def agree(earlier: int, later: int) -> bool:
-        return 0 <= later - earlier <= gap_ns
 
     def messages() -> Iterator[TlogMessage]:
         while True:
@@ -443,19 +443,22 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
             m, after = window[0], window[1:]
             n += 1
             t = m.t_ns
-            # kept when it follows the last kept stamp within the gap and most of the next ones are not before it,
-            # or when most of the next ones follow it within the gap (a logging gap; the first message)
-            in_order = 2 * sum(a.t_ns >= t for a in after) >= len(after)
-            from_last = last is not None and agree(last, t) and in_order
-            to_next = bool(after) and 2 * sum(agree(t, a.t_ns) for a in after) > len(after)
-            if not from_last and not (to_next and (last is None or t >= last)):
-                if to_next and all(a.t_ns < last for a in after):
+            in_order = 2 * sum(a.t_ns >= t for a in after) >= len(after)  # most of the next ones are not before it
+            if last is None:  # the first message: the next ones follow it, and not after a gap of their own making
+                keep = not after or (in_order and after[0].t_ns - t <= gap_ns + (after[-1].t_ns - after[0].t_ns))
+            elif t >= last:  # the last message: no longer a step than the ones before it
+                keep = in_order if after else t - last <= max(gap_ns, 3 * step)
+            else:
+                if after and 2 * sum(t <= a.t_ns < last for a in after) > len(after):
                     raise ReaderError(f"{p}: the logger clock steps back by {(last - t) * 1e-9:.3f} s at message {n} "
                                       "(the following stamps agree with it), so the rest cannot be put in time order")
-                skipped.skip("tlog", "logger stamps out of sequence")
-            else:
-                last = m.t_ns
+                keep = False
+            if keep:
+                step = 0 if last is None else t - last
+                last = t
                 yield m
+            else:
+                skipped.skip("tlog", "logger stamps out of sequence")
             window.pop(0)
     finally:
         conn.close()

@@ -176,6 +176,9 @@ def test_tlog_reader_counts_damage_and_keeps_its_stamps_in_order(tmp_path):
     # a gap in the logging that the following stamps confirm is kept, and so is a stamp exactly repeated
     got, sk = read(good[:20] + [t + 30.0 for t in good[20:]])
     assert len(got) == 40 and not sk and got[20] - got[19] == pytest.approx(30.1)
+    # a sparse stream (a type logged every 10 s, or one type read alone) is kept whole
+    got, sk = read([t0 + 10.0 * k for k in range(8)])
+    assert len(got) == 8 and not sk
     # bytes that frame no message are counted
     got, sk = read(good, junk_after=5)
     assert len(got) == 40 and sk[("tlog", "bad checksum or framing")] >= 1
