@@ -22,12 +22,14 @@ with a left-over ``-wal``/``-journal`` file is recovered by SQLite itself in a t
 read-only). A folder without ``metadata.yaml`` is read from the storage file inside it.
 
 Damage confined to one message (undecodable payload, NaN points, a stamp that goes backwards, an empty scan) is
-skipped and counted in ``skipped``; damage that stops the file from being read raises one :class:`ReaderError`
-naming the file, the topic/connection and the message index.
+skipped and counted in ``skipped``, and so is an mcap chunk whose CRC fails (its messages are counted as lost, the
+other chunks are read); damage that stops the file from being read raises one :class:`ReaderError` naming the
+file, the topic/connection and the message index.
 """
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import json
 import shutil
@@ -188,6 +190,35 @@ def recover_sqlite(path: Path, out_dir: Path) -> Path:
     except sqlite3.DatabaseError as err:
         raise ReaderError(f"{path}: sqlite3 database cannot be recovered: {err}") from err
     return out
+
+
+@contextlib.contextmanager
+def _mcap_bad_chunks_skipped(on_bad):
+    """While active, an indexed mcap read through rosbags skips (and reports to ``on_bad(chunk, n_messages)``) a chunk
+    whose CRC does not match instead of ending the whole read there: the chunk's messages are lost, the others are
+    read. rosbags checks the CRC in the module-level ``msgsrc`` generator it makes per chunk when a read starts; the
+    wrapper is what those generators are made from while this is active (reading is single-threaded)."""
+    from rosbags.rosbag2 import storage_mcap as sm
+
+    orig = sm.msgsrc
+
+    def checked(chunk, channel_map, start, stop, bio):
+        gen = orig(chunk, channel_map, start, stop, bio)
+        yield next(gen)  # the chunk's start-time marker: nothing read yet
+        try:
+            rest = list(gen)  # rosbags itself holds a chunk's messages in a list, so this costs no more memory
+        except sm.ReaderError as err:
+            if "checksum" not in str(err).lower():
+                raise
+            on_bad(chunk, sum(chunk.channel_count.get(cid, 0) for cid in channel_map))
+            return
+        yield from rest
+
+    sm.msgsrc = checked
+    try:
+        yield
+    finally:
+        sm.msgsrc = orig
 
 
 # ------------------------------------------------------------------------------------------------ the reader
@@ -406,9 +437,16 @@ class RosbagRecording(Recording):
             src = reader.messages(connections=conns)
         counts = dict.fromkeys(self._selected, 0)
         last = "start of file"
+
+        def bad_chunk(chunk, n_messages: int) -> None:
+            self.skipped.skip(self.path.name, "mcap chunks with a bad checksum")
+            self.skipped.skip(self.path.name, "messages in them", n_messages)
+            self.last_error = f"{self.path.name}: chunk at byte {chunk.chunk_start_offset}: checksum mismatch"
+
         while True:
             try:
-                conn, t_rec, raw = next(src)
+                with _mcap_bad_chunks_skipped(bad_chunk):
+                    conn, t_rec, raw = next(src)
             except StopIteration:
                 return
             except Exception as err:  # noqa: BLE001 - rosbags raises ReaderError, OSError, struct.error, zlib ...

@@ -257,3 +257,52 @@ def test_ros2_bag_folder_named_dot_bag(tmp_path, closed):
         (imu,) = list(rec)
     assert imu.t_ns == T0
     w.close()
+
+
+def _with_chunk_crcs(mcap: Path) -> list[tuple[int, int]]:
+    """Fill in the CRC of every (uncompressed) chunk of ``mcap``, as ros2 bag's own mcap writer does (rosbags writes
+    0, "no CRC"); returns each chunk's records as (offset, length)."""
+    import binascii
+    import struct
+
+    b = bytearray(mcap.read_bytes())
+    pos, chunks = 8, []
+    while pos + 9 <= len(b):
+        op, (length,) = b[pos], struct.unpack_from("<Q", b, pos + 1)
+        if op == 0x06:
+            body = pos + 9
+            (clen,) = struct.unpack_from("<I", b, body + 28)
+            assert bytes(b[body + 32 : body + 32 + clen]) == b""  # uncompressed
+            (rlen,) = struct.unpack_from("<Q", b, body + 32 + clen)
+            rec0 = body + 40 + clen
+            struct.pack_into("<I", b, body + 24, binascii.crc32(bytes(b[rec0 : rec0 + rlen])))
+            chunks.append((rec0, rlen))
+        if op in (0x0F, 0x02):  # DataEnd, Footer
+            break
+        pos += 9 + length
+    mcap.write_bytes(bytes(b))
+    return chunks
+
+
+def test_a_damaged_checksummed_mcap_chunk_is_skipped_and_counted(tmp_path):
+    # A ros2 bag's mcap carries a CRC per chunk. rosbags stops the whole read at a chunk whose CRC fails (before:
+    # "cannot read past ... Chunk checksum mismatch", every later message lost); now that chunk alone is skipped.
+    path = tmp_path / "c"
+    with BagWriter(path) as w:
+        for k in range(30):
+            w.write("/imu", ImuSample(T0 + k * 10_000_000, np.zeros(3), np.array([0.0, 0.0, float(k)])))
+            if k % 10 == 9:
+                w.flush()  # closes the chunk: three chunks of ten samples
+    mcap = next(path.glob("*.mcap"))
+    chunks = _with_chunk_crcs(mcap)
+    assert len(chunks) == 3
+    with open_recording(path) as rec:
+        assert len(list(rec)) == 30 and not rec.skipped  # good CRCs read as before
+    rec0, rlen = chunks[1]
+    data = bytearray(mcap.read_bytes())
+    data[rec0 + rlen - 3] ^= 0xFF  # inside the last sample of the middle chunk
+    mcap.write_bytes(bytes(data))
+    with open_recording(path) as rec:
+        gyro_z = [r.gyro_radps[2] for r in rec]
+        assert rec.skipped == {(path.name, "mcap chunks with a bad checksum"): 1, (path.name, "messages in them"): 10}
+    assert gyro_z == [float(k) for k in (*range(10), *range(20, 30))]
