@@ -22,8 +22,9 @@ with a left-over ``-wal``/``-journal`` file is recovered by SQLite itself in a t
 read-only). A folder without ``metadata.yaml`` is read from the storage file inside it.
 
 Damage confined to one message (undecodable payload, NaN points, a stamp that goes backwards, an empty scan) is
-skipped and counted in ``skipped``, and so is an mcap chunk whose CRC fails (its messages are counted as lost, the
-other chunks are read); damage that stops the file from being read raises one :class:`ReaderError` naming the
+skipped and counted in ``skipped``, and so is an mcap chunk whose CRC fails, a ROS 1 chunk that does not
+decompress (their messages are counted as lost, the other chunks are read) and a ROS 1 message record that does not
+parse; damage that stops the file from being read raises one :class:`ReaderError` naming the
 file, the topic/connection and the message index.
 """
 
@@ -219,6 +220,65 @@ def _mcap_bad_chunks_skipped(on_bad):
         yield
     finally:
         sm.msgsrc = orig
+
+
+class _Ros1BadChunks:
+    """Damage in a ROS 1 bag that rosbags cannot read past, taken out of its index so that a new read (from the
+    last stamp yielded) goes past it: a chunk whose bz2/lz4 data does not decompress (each chunk's decompressor is
+    wrapped to note a failure), or one message record that does not parse. rosbags reads the messages of the
+    selected connections in the order of their merged index entries, so after ``n_read`` good messages the one that
+    failed is entry ``n_read`` of that order. Not a ROS 1 reader: does nothing."""
+
+    def __init__(self, any_reader) -> None:
+        from rosbags.rosbag1 import Reader as Reader1
+
+        readers = getattr(any_reader, "readers", [])
+        self.reader = readers[0] if len(readers) == 1 and isinstance(readers[0], Reader1) else None
+        self.failed: list[int] = []
+        if self.reader is not None:
+            for pos, ch in list(self.reader.chunks.items()):
+                self.reader.chunks[pos] = ch._replace(decompressor=self._noting(pos, ch.decompressor))
+
+    def _noting(self, pos: int, decompress):
+        def run(data: bytes) -> bytes:
+            try:
+                return decompress(data)
+            except Exception:
+                self.failed.append(pos)
+                raise
+
+        return run
+
+    def drop_failed(self, conns, n_read: int, err: Exception) -> tuple[str, int] | None:
+        """(what was dropped, messages of ``conns`` lost) after the read failed with ``err``, now out of the index;
+        None when this is not a ROS 1 bag, nothing is left to drop, or ``err`` is not damage to one chunk or record
+        (a file that cannot be read at all)."""
+        if self.reader is None:
+            return None
+        from io import BytesIO
+
+        from rosbags.rosbag1 import ReaderError as Ros1Error
+
+        if not self.failed and not isinstance(err, Ros1Error | AssertionError | struct.error | KeyError):
+            return None
+
+        wanted = {c.id for c in conns}
+        order = sorted(e for cid in wanted for e in self.reader.indexes.get(cid, ()))
+        if n_read >= len(order):
+            return None
+        bad = order[n_read]
+        chunk = self.failed.pop() if self.failed else None
+        self.failed.clear()
+        # rosbags closed the chunk it had open before trying the failed one: no chunk is open now
+        self.reader.current_chunk = (-1, BytesIO())
+        lost = 0
+        for cid, entries in self.reader.indexes.items():
+            kept = [e for e in entries if (e.chunk_pos != chunk if chunk is not None else e != bad)]
+            lost += (len(entries) - len(kept)) if cid in wanted else 0
+            self.reader.indexes[cid] = kept
+        if chunk is not None:
+            return "chunks that do not decompress", lost
+        return "message records that do not parse", lost
 
 
 # ------------------------------------------------------------------------------------------------ the reader
@@ -443,6 +503,9 @@ class RosbagRecording(Recording):
             self.skipped.skip(self.path.name, "messages in them", n_messages)
             self.last_error = f"{self.path.name}: chunk at byte {chunk.chunk_start_offset}: checksum mismatch"
 
+        ros1 = _Ros1BadChunks(reader)
+        t_last, n_at_last, resume_skip, n_read = None, 0, 0, 0
+        stuck_at, stuck = -1, 0  # failures with no message read in between: a fourth ends the read
         while True:
             try:
                 with _mcap_bad_chunks_skipped(bad_chunk):
@@ -450,10 +513,32 @@ class RosbagRecording(Recording):
             except StopIteration:
                 return
             except Exception as err:  # noqa: BLE001 - rosbags raises ReaderError, OSError, struct.error, zlib ...
+                stuck = stuck + 1 if n_read == stuck_at else 1
+                stuck_at = n_read
+                dropped = ros1.drop_failed(conns, n_read, err) if stuck <= 3 else None
+                if dropped is not None:
+                    # ROS 1: the chunk that does not decompress, or the one message record that does not parse,
+                    # is dropped from the index and the read resumes at the last stamp yielded, past the messages
+                    # already yielded at it.
+                    what, lost = dropped
+                    self.skipped.skip(self.path.name, what)
+                    if what.startswith("chunks"):
+                        self.skipped.skip(self.path.name, "messages in them", lost)
+                    self.last_error = f"{self.path.name}: after {last}: {type(err).__name__}: {err}"
+                    src = ros1.reader.messages(connections=conns, start=t_last)
+                    resume_skip = n_at_last if t_last is not None else 0
+                    continue
                 raise ReaderError(
                     f"{self.path}: cannot read past {last} "
                     f"({sum(counts.values())} messages read): {type(err).__name__}: {err}"
                 ) from err
+            if resume_skip and t_rec == t_last:
+                resume_skip -= 1
+                continue
+            resume_skip = 0
+            n_read += 1
+            n_at_last = n_at_last + 1 if t_rec == t_last else 1
+            t_last = t_rec
             i = counts[conn.topic]
             counts[conn.topic] = i + 1
             last = f"topic {conn.topic} message #{i} (connection {conn.id})"

@@ -139,16 +139,46 @@ def test_husky_bag_matches_direct_rosbags_read(shared_data):
     assert np.all(np.diff(t) >= 0)
 
 
-def test_husky_bag_corrupt_chunk_is_one_clear_error(shared_data, tmp_path):
+def test_husky_bag_corrupt_chunk_is_skipped_and_the_rest_read(shared_data, tmp_path):
+    # before: "cannot read past topic /imu/data message #..." and every later message lost
     bag = data_file(shared_data, "ros_bags/husky_imu_gps.bag")
     bad = tmp_path / "corrupt.bag"
     data = bytearray(bag.read_bytes())
     data[400_000:400_100] = b"\xff" * 100  # inside a bz2-compressed chunk
     bad.write_bytes(bytes(data))
-    with open_recording(bad) as rec, pytest.raises(ReaderError) as ei:
-        list(rec)
-    msg = str(ei.value)
-    assert str(bad) in msg and "cannot read past topic" in msg and "message #" in msg
+    with open_recording(bag) as rec:
+        good = [(type(r).__name__, r.t_ns) for r in rec]
+    with open_recording(bad) as rec:
+        got = [(type(r).__name__, r.t_ns) for r in rec]
+        skipped = dict(rec.skipped)
+    assert skipped[("corrupt.bag", "chunks that do not decompress")] == 1
+    lost = skipped[("corrupt.bag", "messages in them")]
+    assert 0 < lost == len(good) - len(got)
+    assert set(got) <= set(good) and len(set(got)) == len(got)  # nothing invented, nothing twice
+    assert got[-1] == good[-1]  # read to the end
+    assert [t for _, t in got] == sorted(t for _, t in got)
+
+
+def test_ros1_message_record_that_does_not_parse_is_skipped(tmp_path):
+    # An uncompressed chunk whose one message record is damaged: that message alone is lost.
+    from rosbags.rosbag1 import Reader as Reader1
+
+    path = tmp_path / "r.bag"
+    b = Ros1Bag(path)
+    for k in range(20):
+        b.imu("/imu", T0 + k * 10_000_000)
+    b.close()
+    with Reader1(path) as r:
+        (entries,) = r.indexes.values()
+        chunk = r.chunks[entries[7].chunk_pos]
+        at = chunk.datapos + entries[7].offset
+    data = bytearray(path.read_bytes())
+    data[at + 4 : at + 8] = b"\xff\xff\xff\x7f"  # the record's first header field claims 2 GB
+    path.write_bytes(bytes(data))
+    with open_recording(path) as rec:
+        got = [r.t_ns for r in rec]
+        assert rec.skipped == {("r.bag", "message records that do not parse"): 1}
+    assert got == [T0 + k * 10_000_000 for k in range(20) if k != 7]
 
 
 # ------------------------------------------------------------------------------------------------ bad input
