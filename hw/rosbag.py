@@ -24,8 +24,8 @@ read-only). A folder without ``metadata.yaml`` is read from the storage file ins
 Damage confined to one message (undecodable payload, NaN points, a stamp that goes backwards, an empty scan) is
 skipped and counted in ``skipped``, and so is an mcap chunk whose CRC fails, a ROS 1 chunk that does not
 decompress (their messages are counted as lost, the other chunks are read) and a ROS 1 message record that does not
-parse; damage that stops the file from being read raises one :class:`ReaderError` naming the
-file, the topic/connection and the message index.
+parse; damage that stops the file from being read raises one :class:`ReaderError` naming the file, the
+topic/connection and the message index.
 """
 
 from __future__ import annotations
