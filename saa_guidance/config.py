@@ -488,6 +488,27 @@ class PredictiveConfig(_Strict):
         "encounters): 22 NMACs against 15 (11 new, 4 fixed: 211, 292, 773, 855), dev p95 7.9 -> 9.7 m; only for "
         "tracks coasting 0.5 s or more: 17 (3 new, 1 fixed)",
     )
+    proximity_weight: float = Field(
+        0.0, ge=0,
+        description="conflict-free choice: cost per unit of the mean squared shortfall of the candidate's well-clear "
+        "margin below proximity_margin over the look-ahead (0: off). Against escapes that run beside a crossing "
+        "intruder: a constant-velocity escape along its direction of travel stays conflict-free over the "
+        "look-ahead while the separation never opens (seed-11 encounter 71, -90 deg crossing at 1.2 m/s: 17.3 m "
+        "off the path, return 17.6 s; with it 7.1 m, 10.8 s). Session 23, predictive, against 0 in the same "
+        "battery: seed 7, 1000 encounters: envelope NMACs 14 -> 15 (54, 67 new: slow overtaken Tellos; 855 fixed), "
+        "all NMACs 212 both, LoWC 412 -> 392, return p95 11.3 -> 11.4 s (the field's 11.8), dev p95 7.60 -> 7.65 m "
+        "(8.03); encounters 1000-1499 of the 1500 draw: envelope NMACs 13 both (the same 13), all 138 -> 139, LoWC "
+        "245 -> 232; seed 11, 400: envelope NMACs 11 both (the same), all 97 both, LoWC 172 -> 169, return p95 "
+        "12.0 -> 11.4 s (the field's 11.5), dev p95 7.68 -> 7.39 m (7.78), flights not back on the path 11 -> 8. "
+        "5: seed 7 envelope NMACs 16, LoWC 400; seed 11 return p95 11.8 s; 2: seed-11 encounter 71 unchanged. Off "
+        "by default: at 10 the slow overtakes that the progress weight had fixed wait again (seed 7: 326 11.0 -> "
+        "17.8 s, 957 10.6 -> 12.9 s to return; tests/test_encounters.py), and the envelope NMACs do not fall",
+    )
+    proximity_margin: float = Field(
+        1.0, ge=0,
+        description="proximity_weight: the well-clear margin (share of well clear: 1 = twice the 4 m / 2 m "
+        "cylinder) below which the shortfall costs",
+    )
     best_effort_margin_cap: float | None = Field(
         1.0, description="best effort: NMAC margins above this count alike (then the cost decides; None: no cap)"
     )

@@ -581,6 +581,11 @@ def choose_velocity(
         worst = np.minimum(worst, relative_worst(_margin(*_separations(own_f[:, af], tracks, t_ns, taus[af], cfg,
                                                                       w_probe), *wc), now))
     ok = worst >= 0.0
+    if cfg.proximity_weight > 0.0:
+        # Staying near the intruder costs too: an escape that runs along beside a crossing intruder is conflict-free
+        # over the look-ahead, but the separation never opens and the ownship ends far off the path.
+        m_wc = _margin(dh, dv, sh, sv, *wc)  # (K, T) after the command acts
+        cost = cost + cfg.proximity_weight * np.mean(np.maximum(cfg.proximity_margin - m_wc, 0.0) ** 2, axis=1)
     if np.any(ok):
         if cfg.wc_buffer > 0.0 and np.any(worst >= cfg.wc_buffer):
             # The offset cost pulls the cheapest escape to the edge of well clear, where small prediction errors

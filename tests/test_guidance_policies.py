@@ -723,6 +723,21 @@ def test_the_offset_cost_lets_a_crossing_intruder_pass_instead_of_running_ahead_
     assert H0.min() > 3.9
 
 
+def test_staying_near_a_crossing_intruder_costs_with_proximity_weight():
+    # A slow ownship (1 m/s) and an intruder crossing its path from the left at 1.2 m/s: the escape that runs along
+    # beside it, in its direction of travel, is conflict-free over the look-ahead, but the separation stays small
+    # for long and the ownship ends far off the path (seed-11 encounter 71: 17 m). With proximity_weight 10 (off by
+    # default) the near time and the sideways run are shorter: 4.2 s within 6 m, 3.8 m off the path, against 4.9 s
+    # and 4.5 m without.
+    runs = {}
+    for w in (10.0, 0.0):
+        P, H = _fly_delayed({"proximity_weight": w}, [10.0, 12.0, 10.0], [0.0, -1.2, 0.0], 1.0, 40.0)
+        runs[w] = (0.1 * np.sum(H < 6.0), -P[:, 1].min(), H.min())
+    (near_on, side_on, h_on), (near_off, side_off, h_off) = runs[10.0], runs[0.0]
+    assert near_on < near_off - 0.5 and side_on < side_off - 0.5
+    assert h_on > 4.0 and h_on >= h_off - 0.05
+
+
 def test_backing_away_along_the_path_counts_as_offset():
     # A slow head-on intruder coming down the path: with a large offset weight and an offset measured across the
     # path only, backing away in front of it was "no offset" and conflict-free for any look-ahead (it retreated 20 m
