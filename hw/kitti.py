@@ -442,18 +442,14 @@ class KittiRecording(Recording):
         if meta is not None:
             self.imu_noise = kitti_imu_noise(meta)
             self.imu_metadata = meta
-        imu = _loadtxt(p / SHARED_IMU, "IMU", 8, self.skipped, SHARED_IMU, skiprows=1)
-        if imu.shape[1] != 8:
-            raise ReaderError(f"{p / SHARED_IMU}: expected 8 columns (time dt ax ay az wx wy wz), got {imu.shape[1]}")
+        imu = _loadtxt(p / SHARED_IMU, "IMU", 8, self.skipped, SHARED_IMU, skiprows=1)  # time dt ax ay az wx wy wz
         if self._want("imu"):
             t = np.rint(imu[:, 0] * 1e9).astype(np.int64)
             self._add_imu(SHARED_IMU, t, imu[:, 2:5].copy(), imu[:, 5:8].copy())
 
         gps_path = p / SHARED_GPS
         if gps_path.exists() and self._want("gnss"):
-            gps = _loadtxt(gps_path, "GPS", 4, self.skipped, SHARED_GPS, skiprows=1, delimiter=",")
-            if gps.shape[1] != 4:
-                raise ReaderError(f"{gps_path}: expected 4 columns (Time,X,Y,Z), got {gps.shape[1]}")
+            gps = _loadtxt(gps_path, "GPS", 4, self.skipped, SHARED_GPS, skiprows=1, delimiter=",")  # Time,X,Y,Z
             import pymap3d
 
             lat0, lon0, h0 = self.gnss_origin_lla

@@ -446,7 +446,7 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
             in_order = 2 * sum(a.t_ns >= t for a in after) >= len(after)  # most of the next ones are not before it
             if last is None:  # the first message: the next ones follow it, and not after a gap of their own making
                 keep = not after or (in_order and after[0].t_ns - t <= gap_ns + (after[-1].t_ns - after[0].t_ns))
-            elif t >= last:  # the last message: no longer a step than the ones before it
+            elif t >= last:  # in order; the file's last message: a step no longer than the one before it allows
                 keep = in_order if after else t - last <= max(gap_ns, 3 * step)
             else:
                 if after and 2 * sum(t <= a.t_ns < last for a in after) > len(after):

@@ -249,10 +249,10 @@ class _Ros1BadChunks:
 
         return run
 
-    def drop_failed(self, conns, n_read: int, err: Exception) -> tuple[str, int] | None:
-        """(what was dropped, messages of ``conns`` lost) after the read failed with ``err``, now out of the index;
-        None when this is not a ROS 1 bag, nothing is left to drop, or ``err`` is not damage to one chunk or record
-        (a file that cannot be read at all)."""
+    def drop_failed(self, conns, n_read: int, err: Exception) -> tuple[str, int | None] | None:
+        """(what was dropped, messages of ``conns`` lost with a dropped chunk, None for one record) after the read
+        failed with ``err``, now out of the index; None when this is not a ROS 1 bag, nothing is left to drop, or
+        ``err`` is not damage to one chunk or record (a file that cannot be read at all)."""
         if self.reader is None:
             return None
         from io import BytesIO
@@ -278,7 +278,7 @@ class _Ros1BadChunks:
             self.reader.indexes[cid] = kept
         if chunk is not None:
             return "chunks that do not decompress", lost
-        return "message records that do not parse", lost
+        return "message records that do not parse", None
 
 
 # ------------------------------------------------------------------------------------------------ the reader
@@ -504,7 +504,7 @@ class RosbagRecording(Recording):
             self.last_error = f"{self.path.name}: chunk at byte {chunk.chunk_start_offset}: checksum mismatch"
 
         ros1 = _Ros1BadChunks(reader)
-        t_last, n_at_last, resume_skip, n_read = None, 0, 0, 0
+        t_last, n_at_last, resume_skip = None, 0, 0
         stuck_at, stuck = -1, 0  # failures with no message read in between: a fourth ends the read
         while True:
             try:
@@ -513,6 +513,7 @@ class RosbagRecording(Recording):
             except StopIteration:
                 return
             except Exception as err:  # noqa: BLE001 - rosbags raises ReaderError, OSError, struct.error, zlib ...
+                n_read = sum(counts.values())
                 stuck = stuck + 1 if n_read == stuck_at else 1
                 stuck_at = n_read
                 dropped = ros1.drop_failed(conns, n_read, err) if stuck <= 3 else None
@@ -522,7 +523,7 @@ class RosbagRecording(Recording):
                     # already yielded at it.
                     what, lost = dropped
                     self.skipped.skip(self.path.name, what)
-                    if what.startswith("chunks"):
+                    if lost is not None:  # a whole chunk
                         self.skipped.skip(self.path.name, "messages in them", lost)
                     self.last_error = f"{self.path.name}: after {last}: {type(err).__name__}: {err}"
                     src = ros1.reader.messages(connections=conns, start=t_last)
@@ -536,7 +537,6 @@ class RosbagRecording(Recording):
                 resume_skip -= 1
                 continue
             resume_skip = 0
-            n_read += 1
             n_at_last = n_at_last + 1 if t_rec == t_last else 1
             t_last = t_rec
             i = counts[conn.topic]

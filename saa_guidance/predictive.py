@@ -570,7 +570,8 @@ def choose_velocity(
             # The offset any sidestep needs costs nothing; running far off (ahead of a crossing intruder) does.
             off2 = np.maximum(np.sqrt(off2) - cfg.offset_deadband_m, 0.0) ** 2
         cost = cost + cfg.offset_weight * np.mean(off2, axis=1)
-    worst = relative_worst(_margin(dh, dv, sh, sv, *wc), now)
+    m_wc = _margin(dh, dv, sh, sv, *wc)  # (K, T) well-clear margin after the command acts
+    worst = relative_worst(m_wc, now)
     fast = cfg.timing_robust_share * latency_s + 0.5 * a_h / j_h
     if cfg.timing_robust and fast < commit - 1e-9:  # (with no latency left the two responses are the same)
         # The same candidates acting at once (after the jerk ramp only): a vehicle that answers sooner than the
@@ -584,7 +585,6 @@ def choose_velocity(
     if cfg.proximity_weight > 0.0:
         # Staying near the intruder costs too: an escape that runs along beside a crossing intruder is conflict-free
         # over the look-ahead, but the separation never opens and the ownship ends far off the path.
-        m_wc = _margin(dh, dv, sh, sv, *wc)  # (K, T) after the command acts
         cost = cost + cfg.proximity_weight * np.mean(np.maximum(cfg.proximity_margin - m_wc, 0.0) ** 2, axis=1)
     if np.any(ok):
         if cfg.wc_buffer > 0.0 and np.any(worst >= cfg.wc_buffer):
@@ -612,7 +612,7 @@ def choose_velocity(
     score = worst_n + cfg.best_effort_mean_weight * np.minimum(m_n, 1.0).mean(axis=1)
     # ... and regaining well clear soon: the mean well-clear intrusion over the look-ahead (an escape that keeps the
     # NMAC margin by outrunning an overtaking intruder never ends the conflict; stepping aside or up does).
-    score = score + cfg.best_effort_wc_weight * np.minimum(_margin(dh, dv, sh, sv, *wc), 0.0).mean(axis=1)
+    score = score + cfg.best_effort_wc_weight * np.minimum(m_wc, 0.0).mean(axis=1)
     # Commitment: in a symmetric geometry (head-on) left and right score alike and noise flips the choice every
     # step, which the command shaping averages into no turn at all; changing one's mind must pay.
     change = np.sum((cand - np.asarray(v_cmd_prev_mps, dtype=np.float64)) ** 2, axis=1)
