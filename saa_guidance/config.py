@@ -349,7 +349,7 @@ class PredictiveConfig(_Strict):
         "avoided only on the scan that made it (an avoidance begun on it alone ended, with no hand-back, when the next "
         "scan did not detect it again) at 30 m, i.e. every first detection; seed 7, 1000: envelope NMACs 14 -> 16 "
         "(201, 217, 747 new; 292 fixed), all 212 -> 215, LoWC 412 -> 419, return p95 11.3 -> 11.6 s: one scan "
-        "sooner on a track with no measured velocity buys almost no lateral motion (encounter 8: -0.13 m/s at first)",
+        "sooner on a track with no measured velocity buys almost no lateral motion (encounter 8: 0.1 m/s at first)",
     )
     close_memory_s: float = Field(
         4.0, ge=0, le=10.0,
@@ -500,7 +500,7 @@ class PredictiveConfig(_Strict):
         "(8.03); encounters 1000-1499 of the 1500 draw: envelope NMACs 13 both (the same 13), all 138 -> 139, LoWC "
         "245 -> 232; seed 11, 400: envelope NMACs 11 both (the same), all 97 both, LoWC 172 -> 169, return p95 "
         "12.0 -> 11.4 s (the field's 11.5), dev p95 7.68 -> 7.39 m (7.78), flights not back on the path 11 -> 8. "
-        "5: seed 7 envelope NMACs 16, LoWC 400; seed 11 return p95 11.8 s; 2: seed-11 encounter 71 unchanged. Off "
+        "5: seed 7 envelope NMACs 16, LoWC 400; seed 11 return p95 11.8 s; 2: encounter 71 17.6 s, 18.8 m. Off "
         "by default: at 10 the slow overtakes that the progress weight had fixed wait again (seed 7: 326 11.0 -> "
         "17.8 s, 957 10.6 -> 12.9 s to return; tests/test_encounters.py), and the envelope NMACs do not fall",
     )
