@@ -109,7 +109,8 @@ def replay(
             stats = st.stats
     con.print(f"sent {stats.lidar_packets} LIDAR packets ({stats.scans_encoded} scans encoded), "
               f"{stats.imu_packets} IMU and {stats.gnss_packets} GNSS packets; at worst "
-              f"{stats.late_s_max * 1e3:.1f} ms behind schedule ({stats.schedule_resets} stalls skipped over)")
+              f"{stats.late_s_max * 1e3:.1f} ms behind schedule ({stats.schedule_resets} stalls skipped over); "
+              f"skipped: {stats.skipped.summary()}")
 
 
 def bench_live(

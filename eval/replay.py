@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from hw.errors import ConfigError, SaaError
+from hw.recording import SkipCounter
 
 __all__ = [
     "LiveStreamer",
@@ -173,6 +174,7 @@ class ReplayStats:
     commands_received: list[bytes] = field(default_factory=list)
     t_first_sent: float | None = None
     t_last_sent: float | None = None
+    skipped: SkipCounter = field(default_factory=SkipCounter)  # damage in the source, counted and not sent
 
 
 class LiveStreamer:
@@ -277,9 +279,11 @@ class LiveStreamer:
         src = self.source
         if isinstance(src, str | Path) and Path(src).suffix.lower() in (".pcap", ".pcapng"):
             from hw.pcap import iter_udp
-            from hw.recording import SkipCounter
+            from hw.recording import drop_stamp_glitches
 
-            for d in iter_udp(Path(src), SkipCounter()):
+            # a capture time thrown far off would hold the schedule for hours (or send everything at once)
+            sk = self.stats.skipped
+            for d in drop_stamp_glitches(iter_udp(Path(src), sk), lambda d: d.host_t_ns, sk, "pcap", "datagrams"):
                 if d.dst_port == 2368:
                     yield d.host_t_ns, "lidar", d.payload
                 elif d.dst_port == 8308:
@@ -292,6 +296,7 @@ class LiveStreamer:
             from hw.recording import open_recording
 
             records = open_recording(src, kinds=["lidar", "imu", "gnss"])
+            self.stats.skipped = records.skipped  # the reader counts as it goes
         else:
             records = src
         # scans are stamped at their start and expand into packets spread over the sweep: merge by packet time
@@ -471,6 +476,7 @@ def _streamer_proc(source, kwargs: dict, conn) -> None:
             "scans_encoded": s.scans_encoded, "encode_errors": s.encode_errors, "late_s_max": s.late_s_max,
             "schedule_resets": s.schedule_resets,
             "pty_bytes_dropped": s.pty_bytes_dropped, "commands_received": [c.decode() for c in s.commands_received],
+            "skipped": s.skipped.summary(),
         }))
     finally:
         st.close()

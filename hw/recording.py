@@ -12,16 +12,23 @@ import abc
 import heapq
 import itertools
 from collections import Counter
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 from hw.errors import ReaderError
 from hw.records import CameraFrame, GnssFix, ImuSample, LidarScan, PoseStamped, Record
 
-__all__ = ["Recording", "SkipCounter", "StreamInfo", "merge_in_time", "open_recording", "record_kind"]
+__all__ = ["Recording", "SkipCounter", "StreamInfo", "drop_stamp_glitches", "merge_in_time", "open_recording",
+           "record_kind"]
 
 KINDS = ("lidar", "imu", "gnss", "camera", "truth")
+T = TypeVar("T")
+
+
+def _stamp(rec: Record) -> int:
+    return rec.t_ns
 
 
 def record_kind(rec: Record) -> str:
@@ -93,16 +100,74 @@ class Recording(abc.ABC):
         self.close()
 
 
+STAMP_GLITCH_GAP_NS = 1_000_000_000  # a step ahead longer than this must be confirmed by the next items
+STAMP_GLITCH_END_GAP_NS = 600_000_000_000  # the first and last items: a step of more than this from the rest
+STAMP_GLITCH_VOTES = 4  # items after each one that vote on its stamp
+
+
+def drop_stamp_glitches(
+    items: Iterable[T],
+    stamp_of: Callable[[T], int],
+    skipped: SkipCounter,
+    stream: str,
+    what: str = "records",
+    gap_ns: int = STAMP_GLITCH_GAP_NS,
+    end_gap_ns: int = STAMP_GLITCH_END_GAP_NS,
+    votes: int = STAMP_GLITCH_VOTES,
+) -> Iterator[T]:
+    """Drop (count) items whose stamp was thrown far off the stream's, told by their neighbours.
+
+    A stamp can be damaged without failing any checksum (a logger's or a capture's clock field, a sensor counter
+    that glitched). One thrown ahead would sort to the end of the stream (a recording "spanning" 27 hours, a real-time
+    replay that waits for it), and one at the start would make every later item look out of order. So each item is
+    judged by the next ``votes``: one more than ``gap_ns`` ahead of the last kept stamp is dropped when most of them
+    are more than ``gap_ns`` before it, one more than ``gap_ns`` behind when most of them are more than ``gap_ns``
+    after it (a real gap in the stream is kept: the next items carry on from it; so is a clock that steps back for
+    good, left to the caller's ordering). The first item is dropped when most of
+    the next ones are more than ``gap_ns`` before it, or more than ``end_gap_ns`` after it; the last one when it is
+    more than ``end_gap_ns`` after the one before, or more than ``gap_ns`` before it.
+    """
+    window: list[tuple[int, T]] = []
+    last: int | None = None
+    source = iter(items)
+    done = False
+    while True:
+        while not done and len(window) < votes + 1:
+            nxt = next(source, None)
+            if nxt is None:
+                done = True
+            else:
+                window.append((int(stamp_of(nxt)), nxt))
+        if not window:
+            return
+        (t, item), after = window[0], [a for a, _ in window[1:]]
+        if last is None:
+            glitch = bool(after) and (2 * sum(a < t - gap_ns for a in after) > len(after)
+                                      or 2 * sum(a > t + end_gap_ns for a in after) > len(after))
+        elif t - last > gap_ns:  # ahead: a glitch when the next ones are back before it
+            glitch = 2 * sum(a < t - gap_ns for a in after) > len(after) if after else t - last > end_gap_ns
+        elif last - t > gap_ns:  # behind: a glitch when the next ones do not carry on from it
+            glitch = 2 * sum(a > t + gap_ns for a in after) > len(after) if after else True
+        else:
+            glitch = False
+        if glitch:
+            skipped.skip(stream, f"{what} with a stamp far off their neighbours")
+        else:
+            last = t
+            yield item
+        window.pop(0)
+
+
 def _ordered(name: str, records: Iterable[Record], skipped: SkipCounter, window_ns: int) -> Iterator[Record]:
     """Re-order one stream within ``window_ns`` and drop (count) records that arrive later than that.
 
     Exact duplicates of a stamp already emitted are dropped too: two IMU samples at one instant are one sample
-    logged twice.
+    logged twice. Stamps thrown far ahead are dropped first (:func:`drop_stamp_glitches`).
     """
     heap: list[tuple[int, int, Record]] = []
     last_out: int | None = None
     counter = itertools.count()
-    for rec in records:
+    for rec in drop_stamp_glitches(records, _stamp, skipped, name):
         t = rec.t_ns
         if last_out is not None and t <= last_out:
             skipped.skip(name, "duplicate stamps" if t == last_out else "out-of-order stamps")

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from hw.errors import ConfigError, DecodeError, ReaderError, RecordError
-from hw.recording import Recording, SkipCounter, StreamInfo
+from hw.recording import Recording, SkipCounter, StreamInfo, drop_stamp_glitches
 from hw.records import LidarScan
 
 __all__ = [
@@ -215,6 +215,16 @@ def resolve_hour(toh_ns: np.ndarray, host_t_ns: np.ndarray) -> np.ndarray:
     d = t - host_t_ns
     t = np.where(d > _HOUR_NS // 2, t - _HOUR_NS, t)
     return np.where(d < -_HOUR_NS // 2, t + _HOUR_NS, t)
+
+
+def _packet_time_ns(payload: bytes, host_t_ns: int) -> int:
+    """One data packet's absolute time (ns): :func:`resolve_hour` of its past-the-hour stamp, in plain integers."""
+    toh_ns = int.from_bytes(payload[1200:1204], "little") * 1000
+    t = (host_t_ns // _HOUR_NS) * _HOUR_NS + toh_ns
+    d = t - host_t_ns
+    if d > _HOUR_NS // 2:
+        return t - _HOUR_NS
+    return t + _HOUR_NS if d < -_HOUR_NS // 2 else t
 
 
 class VelodyneDecoder:
@@ -859,29 +869,37 @@ class PcapRecording(Recording):
                 last_t = s.t_ns
                 yield s
 
-        for d in iter_udp(self.path, self.skipped, name):
-            if d.dst_port == self.port:
-                if len(d.payload) != DATA_PACKET_SIZE:
-                    self.skipped.skip(name, "data packets of wrong length")
-                    continue
-                batch.append(d.payload)
-                stamps.append(d.host_t_ns)
-                if len(batch) >= self.batch_packets:
-                    yield from ordered(asm.add_many(batch, stamps))
-                    batch, stamps = [], []
-            elif d.dst_port == self.position_port:
-                try:
-                    pos = decode_position_packet(d.payload)
-                except DecodeError as err:
-                    self.skipped.skip(f"udp:{self.position_port}", "bad position packets")
-                    if len(self.position_errors) < 20:
-                        self.position_errors.append(f"{self.path}: byte {d.offset}: {err}")
-                    continue
-                self.n_position_packets += 1
-                if len(self.position_packets) < 1000:
-                    self.position_packets.append(pos)
-            else:
-                self.skipped.skip(name, "other UDP datagrams")
+        def data_packets() -> Iterator[tuple[bytes, int]]:
+            """(payload, capture time) of the data packets; position packets are decoded on the way."""
+            for d in iter_udp(self.path, self.skipped, name):
+                if d.dst_port == self.port:
+                    if len(d.payload) != DATA_PACKET_SIZE:
+                        self.skipped.skip(name, "data packets of wrong length")
+                        continue
+                    yield d.payload, d.host_t_ns
+                elif d.dst_port == self.position_port:
+                    try:
+                        pos = decode_position_packet(d.payload)
+                    except DecodeError as err:
+                        self.skipped.skip(f"udp:{self.position_port}", "bad position packets")
+                        if len(self.position_errors) < 20:
+                            self.position_errors.append(f"{self.path}: byte {d.offset}: {err}")
+                        continue
+                    self.n_position_packets += 1
+                    if len(self.position_packets) < 1000:
+                        self.position_packets.append(pos)
+                else:
+                    self.skipped.skip(name, "other UDP datagrams")
+
+        # A packet whose time (its own past-the-hour stamp on the capture clock's hour) is thrown far off its
+        # neighbours would otherwise become a scan of its own hours away.
+        for payload, host_t_ns in drop_stamp_glitches(data_packets(), lambda d: _packet_time_ns(*d), self.skipped,
+                                                      name, "data packets"):
+            batch.append(payload)
+            stamps.append(host_t_ns)
+            if len(batch) >= self.batch_packets:
+                yield from ordered(asm.add_many(batch, stamps))
+                batch, stamps = [], []
         if batch:
             yield from ordered(asm.add_many(batch, stamps))
         yield from ordered(asm.flush())
