@@ -856,7 +856,8 @@ class VectorNavRecording(Recording):
 
     def _ascii_records(self, skipped: SkipCounter) -> Iterator[tuple[str, Record]]:
         name = self.path.name
-        n_sent = 0
+        n_sent = n_timed = 0
+        first_untimed: tuple[int, str] | None = None
         with self.path.open("r", encoding="ascii", errors="replace", newline="") as f:
             for lineno, line in enumerate(f, start=1):
                 m = _SENTENCE_RE.search(line)
@@ -874,11 +875,12 @@ class VectorNavRecording(Recording):
                 t = _line_time_ns(line[: m.start()])
                 if t is None:
                     if self.ascii_rate_hz is None:
-                        raise ReaderError(
-                            f"{self.path}: line {lineno}: ${msg.kind} sentence without a timestamp; "
-                            "pass ascii_rate_hz (the sensor's output rate) to stamp untimed sentences"
-                        )
+                        # One damaged stamp costs its sentence; a log with no stamps at all is an error (below).
+                        skipped.skip(name, "sentences without a line timestamp")
+                        first_untimed = first_untimed or (lineno, msg.kind)
+                        continue
                     t = round(n_sent * 1e9 / self.ascii_rate_hz)
+                n_timed += 1
                 n_sent += 1
                 try:
                     rec = ascii_to_record(msg, t)
@@ -891,6 +893,13 @@ class VectorNavRecording(Recording):
                     skipped.skip(name, f"${msg.kind} sentences (no record kind)")
                     continue
                 yield "imu", rec
+        if first_untimed is not None and n_timed == 0:
+            lineno, kind = first_untimed
+            raise ReaderError(
+                f"{self.path}: no $VN sentence has a host timestamp at the start of its line (unix seconds, then a "
+                f"separator; the first, line {lineno}, a ${kind}); a log without stamps needs the sensor's output "
+                "rate (VectorNavRecording ascii_rate_hz)"
+            )
 
     def streams(self) -> list[StreamInfo]:
         if self._counts is None:

@@ -384,12 +384,21 @@ def test_ascii_files_skip_and_count_bad_lines(tmp_path):
 
     bare = tmp_path / "bare.txt"
     bare.write_text(f"{good}\r\n{good}\r\n")
-    with pytest.raises(
-        ReaderError, match=r"bare.txt: line 1: \$VNYMR sentence without a timestamp; pass ascii_rate_hz"
-    ):
+    with pytest.raises(ReaderError, match=r"bare.txt: no \$VN sentence has a host timestamp at the start of its "
+                       r"line .*the first, line 1, a \$VNYMR.*ascii_rate_hz"):
         list(open_recording(bare))
     timed = list(VectorNavRecording(bare, ascii_rate_hz=40.0))
     assert [s.t_ns for s in timed] == [0, 25_000_000]
+
+    # one line whose stamp is damaged (NaN, cut) costs that sentence only, counted
+    lines = [f"{1700000000 + i * 0.025:.4f},{good}" for i in range(6)]
+    lines[2] = f"nan,{good}"
+    lines[4] = f"1700000000.x,{good}"
+    one = tmp_path / "one.csv"
+    one.write_text("t,raw\n" + "\n".join(lines) + "\n")
+    rec = open_recording(one)
+    assert len(list(rec)) == 4
+    assert rec.skipped.summary() == "one.csv: 2 sentences without a line timestamp"
 
 
 def test_leading_host_stamps_in_any_unit():
