@@ -28,6 +28,9 @@ _LINK_RAW = (101, 12, 14)
 _LINK_LOOP = 0
 _LINK_SLL = 113
 _LINK_SLL2 = 276
+_LINKS = {_LINK_ETHERNET: "Ethernet", **{k: "raw IPv4" for k in _LINK_RAW}, _LINK_LOOP: "BSD loopback",
+          _LINK_SLL: "Linux cooked", _LINK_SLL2: "Linux cooked v2"}
+_RESYNC_SPAN = 1 << 22  # how far past a corrupt record header the next good one is searched for, bytes
 _MAX_RECORD = 1 << 18  # larger than any sane snaplen: a header claiming more is corrupt, not a big packet
 
 
@@ -157,8 +160,11 @@ def iter_udp(path: Path, skipped: SkipCounter, stream: str = "pcap") -> Iterator
         if len(rest) < 20:
             raise ReaderError(f"{path}: pcap global header truncated at byte {4 + len(rest)} (need 24 bytes)")
         link = struct.unpack(endian + "I", rest[16:20])[0] & 0x0FFFFFFF
+        _check_link(path, link, "the global header")
         offset = 24
         rec_fmt = struct.Struct(endian + "IIII")
+        frac_max = 1_000_000_000 // frac_ns
+        last_sec: int | None = None
         while True:
             hdr = f.read(16)
             if not hdr:
@@ -167,11 +173,25 @@ def iter_udp(path: Path, skipped: SkipCounter, stream: str = "pcap") -> Iterator
                 skipped.skip(stream, f"truncated records (file ends at byte {offset + len(hdr)})")
                 return
             sec, frac, incl, _orig = rec_fmt.unpack(hdr)
-            if incl > _MAX_RECORD or frac >= 1_000_000_000 // frac_ns:
-                raise ReaderError(
-                    f"{path}: corrupt pcap record header at byte {offset} "
-                    f"(captured length {incl}, sub-second field {frac}); cannot find the next record"
-                )
+            if incl > _MAX_RECORD or frac >= frac_max:
+                # A damaged record header (one flipped bit in a length) would lose the rest of the capture: look
+                # for the next header that is sane and followed by another sane one (or the end of the file).
+                nxt, end = _resync(f, offset + 1, rec_fmt, frac_max, last_sec)
+                if nxt is None and end is not None:  # the damage is in the last record(s)
+                    skipped.skip(stream, "records lost to a corrupt record header")
+                    skipped.skip(stream, "bytes skipped resynchronising", end - offset)
+                    return
+                if nxt is None:
+                    raise ReaderError(
+                        f"{path}: corrupt pcap record header at byte {offset} (captured length {incl}, sub-second "
+                        f"field {frac}); no good record header in the next {_RESYNC_SPAN} bytes"
+                    )
+                skipped.skip(stream, "records lost to a corrupt record header")
+                skipped.skip(stream, "bytes skipped resynchronising", nxt - offset)
+                offset = nxt
+                f.seek(offset)
+                continue
+            last_sec = sec
             frame = f.read(incl)
             if len(frame) < incl:
                 skipped.skip(stream, f"truncated records (file ends at byte {offset + 16 + len(frame)})")
@@ -181,6 +201,51 @@ def iter_udp(path: Path, skipped: SkipCounter, stream: str = "pcap") -> Iterator
             if d is not None:
                 yield d
             offset += 16 + incl
+
+
+def _check_link(path: Path, link: int, where: str) -> None:
+    if link not in _LINKS:
+        known = ", ".join(f"{k} {v}" for k, v in sorted(_LINKS.items()))
+        raise ReaderError(f"{path}: link type {link} in {where} is not supported (known: {known})")
+
+
+def _sane_record(sec: int, frac: int, incl: int, _orig: int, frac_max: int, last_sec: int | None) -> bool:
+    """A classic pcap record header found by :func:`_resync` among packet bytes: a captured length within reason,
+    its time within an hour of the previous record's. The original length is information only."""
+    return 0 < incl <= _MAX_RECORD and frac < frac_max and (last_sec is None or abs(sec - last_sec) <= 3600)
+
+
+def _resync(f, start: int, rec_fmt: struct.Struct, frac_max: int, last_sec: int | None
+            ) -> tuple[int | None, int | None]:
+    """(offset of the first sane record header after ``start`` whose record is followed by another sane header or
+    by the end of the file, None when there is none within ``_RESYNC_SPAN`` bytes; the file's size when the search
+    reached its end, else None)."""
+    f.seek(start)
+    buf = f.read(_RESYNC_SPAN + 2 * (16 + _MAX_RECORD))
+    at_end = len(buf) < _RESYNC_SPAN + 2 * (16 + _MAX_RECORD)
+    hits: set[int] = set()
+    if last_sec is None:  # the first record's header: every offset near it is a candidate
+        hits.update(range(min(len(buf), 1 << 16)))
+    # Candidates: the previous record's second (and the next few) as the header's first field.
+    for sec in ([] if last_sec is None else range(max(last_sec - 1, 0), last_sec + 60)):
+        pat = rec_fmt.pack(sec, 0, 0, 0)[:4]
+        i = buf.find(pat)
+        while 0 <= i < _RESYNC_SPAN:
+            hits.add(i)
+            i = buf.find(pat, i + 1)
+    for i in sorted(hits):
+        if i + 16 > len(buf):
+            break
+        sec, frac, incl, orig = rec_fmt.unpack_from(buf, i)
+        if not _sane_record(sec, frac, incl, orig, frac_max, last_sec):
+            continue
+        j = i + 16 + incl
+        end = start + len(buf) if at_end else None
+        if j == len(buf) and at_end:
+            return start + i, end
+        if j + 16 <= len(buf) and _sane_record(*rec_fmt.unpack_from(buf, j), frac_max, sec):
+            return start + i, end
+    return None, (start + len(buf) if at_end else None)
 
 
 def _iter_pcapng(path: Path, f, skipped: SkipCounter, stream: str) -> Iterator[UdpDatagram]:
@@ -226,6 +291,7 @@ def _iter_pcapng(path: Path, f, skipped: SkipCounter, stream: str) -> Iterator[U
                     r = body[opt + 4]
                     ns_per_tick = 1e9 * (2.0 ** -(r & 0x7F) if r & 0x80 else 10.0**-r)
                 opt += 4 + ((olen + 3) // 4) * 4
+            _check_link(path, link, f"interface block {len(ifaces)}")
             ifaces.append((link, ns_per_tick))
         elif btype == 6:  # enhanced packet
             if len(body) < 20:

@@ -521,9 +521,30 @@ def test_truncated_and_corrupt_captures(tmp_path):
     b = bytearray(data)
     b[24 + rec_len + 8 : 24 + rec_len + 12] = (10**7).to_bytes(4, "little")  # second record's captured length
     bad_rec.write_bytes(bytes(b))
-    rec = PcapRecording(bad_rec, model="VLP16")
-    with pytest.raises(ReaderError, match=rf"rec.pcap: corrupt pcap record header at byte {24 + rec_len} "):
-        list(rec)
+    # a damaged record header costs its record: the next good header is found and the rest read
+    skipped = SkipCounter()
+    assert len(list(iter_udp(bad_rec, skipped))) == len(pk) - 1
+    assert skipped == {("pcap", "records lost to a corrupt record header"): 1,
+                       ("pcap", "bytes skipped resynchronising"): rec_len}
+    for at in (24, 24 + (len(pk) - 1) * rec_len):  # the first record's header, the last one's
+        b = bytearray(data)
+        b[at + 8 : at + 12] = (2**32 - 16).to_bytes(4, "little")
+        bad_rec.write_bytes(bytes(b))
+        skipped = SkipCounter()
+        assert len(list(iter_udp(bad_rec, skipped))) == len(pk) - 1, at
+        assert skipped[("pcap", "records lost to a corrupt record header")] == 1
+    # with no good header in the 4 MB after the damage (garbage to the end within it is counted, like a cut), an error
+    b = bytearray(data)
+    b[24 + rec_len :] = bytes([0xA5]) * (len(b) - 24 - rec_len)
+    bad_rec.write_bytes(bytes(b) + bytes(5 << 20))
+    with pytest.raises(ReaderError, match=rf"rec.pcap: corrupt pcap record header at byte {24 + rec_len} .*"
+                       r"no good record header in the next 4194304 bytes"):
+        list(iter_udp(bad_rec, SkipCounter()))
+    link = bytearray(data)
+    link[20:24] = (147).to_bytes(4, "little")
+    bad_rec.write_bytes(bytes(link))
+    with pytest.raises(ReaderError, match=r"rec.pcap: link type 147 in the global header is not supported"):
+        list(iter_udp(bad_rec, SkipCounter()))
 
     short = tmp_path / "short.pcap"
     short.write_bytes(data[:10])
