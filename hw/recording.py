@@ -262,6 +262,8 @@ def open_recording(
 
         if looks_like_vn_ascii(p):
             return VectorNavRecording(p, kinds=kinds, **options)
+        if p.stat().st_size == 0:
+            raise ReaderError(f"{p}: empty file (0 bytes), no VectorNav ASCII sentences")
     raise ReaderError(
         f"{p}: unrecognised recording format '{suffix or p.name}' "
         "(expected .bag, ROS 2 bag folder/.mcap/.db3, KITTI folder, .pcap, .vnbin or VectorNav ASCII)"

@@ -390,6 +390,10 @@ def test_ascii_files_skip_and_count_bad_lines(tmp_path):
     timed = list(VectorNavRecording(bare, ascii_rate_hz=40.0))
     assert [s.t_ns for s in timed] == [0, 25_000_000]
 
+    (tmp_path / "empty.csv").write_bytes(b"")
+    with pytest.raises(ReaderError, match=r"empty.csv: empty file \(0 bytes\), no VectorNav ASCII sentences"):
+        open_recording(tmp_path / "empty.csv")
+
     # one line whose stamp is damaged (NaN, cut) costs that sentence only, counted
     lines = [f"{1700000000 + i * 0.025:.4f},{good}" for i in range(6)]
     lines[2] = f"nan,{good}"
