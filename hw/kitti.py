@@ -156,7 +156,7 @@ def _loadtxt(path: Path, what: str, n_cols: int | None = None, skipped=None, str
     _need(path, what)
     try:
         arr = np.loadtxt(path, dtype=np.float64, ndmin=2, **kw)
-        if n_cols is None or (arr.shape[1] == n_cols and (skipped is None or np.isfinite(arr).all())):
+        if (n_cols is None or arr.shape[1] == n_cols) and np.isfinite(arr).all():
             return arr
     except ValueError:
         pass
@@ -178,13 +178,38 @@ def _loadtxt(path: Path, what: str, n_cols: int | None = None, skipped=None, str
             width = len(row)
         if row is None or len(row) != width or not all(np.isfinite(row)):
             if skipped is None:
-                raise ReaderError(f"{path}: cannot parse {what}: line {no} is not {width} numbers: {line[:60]!r}")
+                bad = "has a non-finite value" if row is not None and len(row) == width else f"is not {width} numbers"
+                raise ReaderError(f"{path}: cannot parse {what}: line {no} {bad}: {line[:60]!r}")
             skipped.skip(stream, "malformed rows")
             continue
         rows.append(row)
     if not rows:
         raise ReaderError(f"{path}: cannot parse {what}: no row of {width} numbers")
     return np.asarray(rows, dtype=np.float64)
+
+
+def _line_of_row(path: Path, row: int) -> int:
+    """The 1-based line number of table row ``row`` (0-based) as np.loadtxt counts rows (blank and # lines skipped)."""
+    n = -1
+    for no, line in enumerate(path.read_text().splitlines(), start=1):
+        if line.strip() and not line.lstrip().startswith("#"):
+            n += 1
+            if n == row:
+                return no
+    return n + 1
+
+
+def _frame_times(path: Path, what: str) -> np.ndarray:
+    """The one-column times (s) of a table whose rows line up with poses or scans: they must increase."""
+    t = _loadtxt(path, what)[:, 0]
+    back = np.flatnonzero(np.diff(t) <= 0)
+    if back.size:
+        i = int(back[0]) + 1
+        raise ReaderError(
+            f"{path}: {what} do not increase: line {_line_of_row(path, i)} ({t[i]:.6f} s) is not after "
+            f"line {_line_of_row(path, i - 1)} ({t[i - 1]:.6f} s)"
+        )
+    return t
 
 
 def _read_calib(path: Path) -> dict[str, np.ndarray]:
@@ -471,7 +496,7 @@ class KittiRecording(Recording):
         if poses or times or scans:
             if not times:
                 raise ReaderError(f"{p / 'KITTI_00_gt_times_evo.txt'}: missing KITTI file (ground-truth times)")
-            t_rel = _loadtxt(times[0], "ground-truth times")[:, 0]
+            t_rel = _frame_times(times[0], "ground-truth times")
             t_frame = np.rint((self.truth_t0_s + t_rel) * 1e9).astype(np.int64)
         if poses:
             if not calib_cam:
@@ -511,7 +536,7 @@ class KittiRecording(Recording):
             if name not in seqs:
                 raise ReaderError(f"{p}: no sequence '{name}' in sequences/ (have: {', '.join(seqs) or 'none'})")
             p = p / "sequences" / name
-        t_rel = _loadtxt(p / "times.txt", "frame times")[:, 0]
+        t_rel = _frame_times(p / "times.txt", "frame times")
         t_frame = np.rint((self.time_offset_s + t_rel) * 1e9).astype(np.int64)
         imu_calib = p / "calib_imu_to_velo.txt"
         T_velo_imu = _T_velo_imu(imu_calib) if imu_calib.exists() else None

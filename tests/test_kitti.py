@@ -294,3 +294,71 @@ def test_kitti_imu_model_floors_the_accelerometer_bias_walk_for_the_localizer():
     assert nav.accel_bias_random_walk == KITTI_ACCEL_BIAS_WALK_FLOOR > raw.accel_bias_random_walk == 1.67e-4
     assert nav.gyro_bias_random_walk == raw.gyro_bias_random_walk == 2.91e-6
     assert kitti_imu_noise({**meta, "AccelerometerBiasSigma": 0.05}).accel_bias_random_walk == 0.05  # a floor only
+
+
+# ------------------------------------------------------------------------------------------------ damaged input
+
+IMU_HEAD = "Time dt accelX accelY accelZ omegaX omegaY omegaZ\n"
+
+
+def _shared_folder(d: Path, n: int = 4) -> Path:
+    """A minimal shared-layout folder: two IMU rows, ``n`` poses and times 0.1 s apart, both calibration files."""
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "KittiEquivBiasedImu.txt").write_text(IMU_HEAD + "1.0 0.01 0 0 9.8 0 0 0\n1.01 0.01 0 0 9.8 0 0 0\n")
+    np.savetxt(d / "KITTI_00_gt_poses_evo.txt", _pose_rows(n))
+    np.savetxt(d / "KITTI_00_gt_times_evo.txt", np.arange(n) * 0.1)
+    (d / "calib_odometry_seq00.txt").write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    (d / "calib_imu_to_velo_2011_10_03.txt").write_text("R: 1 0 0 0 1 0 0 0 1\nT: -0.81 0.32 -0.80\n")
+    return d
+
+
+def _set_line(path: Path, lineno: int, text: str) -> None:
+    lines = path.read_text().splitlines()
+    lines[lineno - 1] = text
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_nan_in_poses_or_times_is_an_error_naming_the_line(tmp_path):
+    d = _shared_folder(tmp_path / "k")
+    with KittiRecording(d, truth_t0_s=1.0) as rec:
+        assert [s.count for s in rec.streams() if s.kind == "truth"] == [4]
+    # before: numpy's "SVD did not converge" traceback from the orthonormalisation
+    poses = d / "KITTI_00_gt_poses_evo.txt"
+    _set_line(poses, 3, " ".join(["nan", *poses.read_text().splitlines()[2].split()[1:]]))
+    with pytest.raises(ReaderError, match=r"gt_poses_evo.txt: cannot parse ground-truth poses: line 3 has a "
+                                          r"non-finite value: 'nan "):
+        KittiRecording(d, truth_t0_s=1.0)
+    _shared_folder(d)
+    # before: NaN cast to int64 (a span of 1.8e10 s, a pose 6e10 m away), or a pose miscounted as out of order
+    _set_line(d / "KITTI_00_gt_times_evo.txt", 2, "nan")
+    with pytest.raises(ReaderError, match=r"gt_times_evo.txt: cannot parse ground-truth times: line 2 has a "
+                                          r"non-finite value: 'nan'"):
+        KittiRecording(d, truth_t0_s=1.0)
+    _set_line(d / "KITTI_00_gt_times_evo.txt", 2, "inf")
+    with pytest.raises(ReaderError, match="line 2 has a non-finite value: 'inf'"):
+        KittiRecording(d, truth_t0_s=1.0)
+
+
+def test_truth_times_that_do_not_increase_are_an_error_naming_the_line(tmp_path):
+    d = _shared_folder(tmp_path / "k")
+    times = d / "KITTI_00_gt_times_evo.txt"
+    times.write_text("0.0\n0.1\n\n-50\n0.3\n")  # before: read as 4 poses over 50.3 s, nothing said
+    with pytest.raises(ReaderError) as ei:
+        KittiRecording(d, truth_t0_s=1.0)
+    assert str(ei.value) == (
+        f"{times}: ground-truth times do not increase: line 4 (-50.000000 s) is not after line 2 (0.100000 s)"
+    )
+    times.write_text("0.0\n9e4\n0.2\n0.3\n")  # one time thrown ahead: both lines are named
+    with pytest.raises(ReaderError, match=r"line 3 \(0.200000 s\) is not after line 2 \(90000.000000 s\)"):
+        KittiRecording(d, truth_t0_s=1.0)
+    times.write_text("0.0\n0.1\n0.1\n0.3\n")  # a repeated time cannot be two frames either
+    with pytest.raises(ReaderError, match=r"line 3 \(0.100000 s\) is not after line 2"):
+        KittiRecording(d, truth_t0_s=1.0)
+    # the odometry layout's times.txt lines up with its poses and scans the same way
+    seq = _odometry_folder(tmp_path / "odo")
+    (seq / "times.txt").write_text("0.0\n0.2\n0.1\n0.3\n")
+    with pytest.raises(ReaderError, match=r"times.txt: frame times do not increase: line 3 \(0.100000 s\)"):
+        KittiRecording(seq)
+    (seq / "times.txt").write_text("0.0\nnan\n0.2\n0.3\n")
+    with pytest.raises(ReaderError, match=r"times.txt: cannot parse frame times: line 2 has a non-finite value"):
+        KittiRecording(seq)
