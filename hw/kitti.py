@@ -212,19 +212,21 @@ def _frame_times(path: Path, what: str) -> np.ndarray:
     return t
 
 
-def _read_calib(path: Path) -> dict[str, np.ndarray]:
-    """KITTI ``key: v v v`` calibration file into arrays (non-numeric values skipped)."""
+def _read_calib(path: Path) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    """KITTI ``key: v v v`` calibration file into arrays (non-numeric values skipped), and the line of each key."""
     out: dict[str, np.ndarray] = {}
+    where: dict[str, int] = {}
     for lineno, line in enumerate(_need(path, "calibration").read_text().splitlines(), 1):
         if ":" not in line or line.lstrip().startswith("#"):
             continue
         key, val = line.split(":", 1)
         try:
             out[key.strip()] = np.array([float(v) for v in val.split()])
+            where[key.strip()] = lineno
         except ValueError:
             if key.strip() not in ("calib_time",):
                 raise ReaderError(f"{path}: line {lineno}: '{key.strip()}' is not a list of numbers") from None
-    return out
+    return out, where
 
 
 def _rt_to_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -232,6 +234,33 @@ def _rt_to_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T[:3, :3] = np.asarray(R, dtype=np.float64).reshape(3, 3)
     T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
     return T
+
+
+# A rotation block printed with few digits is put back on SO(3) (_orthonormalise); one further off than this (max
+# |R^T R - I|) or with det < 0 is not a rotation. KITTI's files print 7 digits: the real ones are off by < 3e-7.
+ROTATION_TOL = 1e-3
+
+
+def _not_rotations(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For (N, 3, 3) finite blocks: (indices of those that are not rotations, their |R^T R - I| max, their det)."""
+    err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = np.flatnonzero((err > ROTATION_TOL) | (det <= 0))
+    return bad, err[bad], det[bad]
+
+
+def _calib_transform(path: Path, c: dict[str, np.ndarray], where: dict[str, int], T: np.ndarray,
+                     keys: tuple[str, ...]) -> np.ndarray:
+    """``T`` built from the calibration lines ``keys`` (the rotation's key first), checked and orthonormalised."""
+    for k in keys:
+        if not np.isfinite(c[k]).all():
+            i = int(np.flatnonzero(~np.isfinite(c[k]))[0])
+            raise ReaderError(f"{path}: line {where[k]}: '{k}' has a non-finite value ({c[k][i]} at number {i + 1})")
+    bad, err, det = _not_rotations(T[None, :3, :3])
+    if bad.size:
+        raise ReaderError(f"{path}: line {where[keys[0]]}: '{keys[0]}' is not a rotation "
+                          f"(max |R^T R - I| = {err[0]:.3g}, det = {det[0]:.3g})")
+    return _orthonormalise(T[None])[0]
 
 
 def _orthonormalise(T: np.ndarray) -> np.ndarray:
@@ -249,23 +278,23 @@ def _orthonormalise(T: np.ndarray) -> np.ndarray:
 
 
 def _T_velo_imu(path: Path) -> np.ndarray:
-    c = _read_calib(path)
+    c, where = _read_calib(path)
     if "R" not in c or "T" not in c or c["R"].size != 9 or c["T"].size != 3:
         raise ReaderError(f"{path}: expected 'R:' (9 numbers) and 'T:' (3 numbers) lines (IMU to velodyne)")
-    return _orthonormalise(_rt_to_T(c["R"], c["T"])[None])[0]
+    return _calib_transform(path, c, where, _rt_to_T(c["R"], c["T"]), ("R", "T"))
 
 
 def _T_cam0_velo(path: Path, notes: list[str]) -> np.ndarray:
-    c = _read_calib(path)
+    c, where = _read_calib(path)
     if "Tr" in c:
         if c["Tr"].size != 12:
             raise ReaderError(f"{path}: 'Tr' has {c['Tr'].size} numbers, expected 12")
         T = np.eye(4)
         T[:3] = c["Tr"].reshape(3, 4)
-        return _orthonormalise(T[None])[0]
+        return _calib_transform(path, c, where, T, ("Tr",))
     if "R" in c and "T" in c:  # raw calib_velo_to_cam.txt (unrectified cam0; R_rect is ~1e-3 rad from identity)
         notes.append(f"{path.name}: raw velo_to_cam used without R_rect")
-        return _orthonormalise(_rt_to_T(c["R"], c["T"])[None])[0]
+        return _calib_transform(path, c, where, _rt_to_T(c["R"], c["T"]), ("R", "T"))
     notes.append(f"{path.name} has no 'Tr' line: used the published KITTI odometry Tr of sequences 00-02")
     return KITTI_TR_SEQ00_02.copy()
 
@@ -420,6 +449,10 @@ class KittiRecording(Recording):
             raise ReaderError(f"{path}: expected 12 numbers (3x4 row-major) per pose, got {arr.shape[1]}")
         P = np.tile(np.eye(4), (arr.shape[0], 1, 1))
         P[:, :3, :] = arr.reshape(-1, 3, 4)
+        bad, err, det = _not_rotations(P[:, :3, :3])
+        if bad.size:
+            raise ReaderError(f"{path}: ground-truth poses: line {_line_of_row(path, int(bad[0]))}: the 3x3 block is "
+                              f"not a rotation (max |R^T R - I| = {err[0]:.3g}, det = {det[0]:.3g})")
         return _orthonormalise(P)
 
     def _add_truth(self, name: str, t_ns: np.ndarray, T: np.ndarray) -> None:

@@ -362,3 +362,54 @@ def test_truth_times_that_do_not_increase_are_an_error_naming_the_line(tmp_path)
     (seq / "times.txt").write_text("0.0\nnan\n0.2\n0.3\n")
     with pytest.raises(ReaderError, match=r"times.txt: cannot parse frame times: line 2 has a non-finite value"):
         KittiRecording(seq)
+
+
+def test_calibration_must_be_finite_and_a_rotation(tmp_path):
+    d = _shared_folder(tmp_path / "k")
+    imu_velo, cam = d / "calib_imu_to_velo_2011_10_03.txt", d / "calib_odometry_seq00.txt"
+    # rounding as printed (4 digits of a 0.1 rad turn) is accepted and put back on SO(3)
+    c, s = np.cos(0.1), np.sin(0.1)
+    imu_velo.write_text(f"calib_time: 15-Mar-2012 11:45:23\nR: {c:.4f} {-s:.4f} 0 {s:.4f} {c:.4f} 0 0 0 1\nT: 1 2 3\n")
+    with KittiRecording(d, truth_t0_s=1.0) as rec:
+        R = np.linalg.inv(rec.T_body_lidar)[:3, :3]
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(R, [[c, -s, 0], [s, c, 0], [0, 0, 1]], atol=1e-4)
+    # before: numpy's "SVD did not converge" traceback
+    imu_velo.write_text("calib_time: 15-Mar-2012 11:45:23\nR: nan 0 0 0 1 0 0 0 1\nT: 0 0 0\n")
+    with pytest.raises(ReaderError) as ei:
+        KittiRecording(d, truth_t0_s=1.0)
+    assert str(ei.value) == f"{imu_velo}: line 2: 'R' has a non-finite value (nan at number 1)"
+    imu_velo.write_text("R: 1 0 0 0 1 0 0 0 1\nT: 0 inf 0\n")
+    with pytest.raises(ReaderError, match=r"line 2: 'T' has a non-finite value \(inf at number 2\)"):
+        KittiRecording(d, truth_t0_s=1.0)
+    # before: an all-zero R silently became the identity, a mirror silently a rotation
+    imu_velo.write_text("R: 0 0 0 0 0 0 0 0 0\nT: 0 0 0\n")
+    with pytest.raises(ReaderError) as ei:
+        KittiRecording(d, truth_t0_s=1.0)
+    assert str(ei.value) == f"{imu_velo}: line 1: 'R' is not a rotation (max |R^T R - I| = 1, det = 0)"
+    imu_velo.write_text("R: 1 0 0 0 1 0 0 0 -1\nT: 0 0 0\n")
+    with pytest.raises(ReaderError, match=r"'R' is not a rotation \(max \|R\^T R - I\| = 0, det = -1\)"):
+        KittiRecording(d, truth_t0_s=1.0)
+    imu_velo.write_text("R: 1 0 0 0 1 0 0 0 1\nT: 0 0 0\n")
+    cam.write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\nTr: nan 0 0 0 0 1 0 0 0 0 1 0\n")
+    with pytest.raises(ReaderError, match=r"calib_odometry_seq00.txt: line 2: 'Tr' has a non-finite value"):
+        KittiRecording(d, truth_t0_s=1.0)
+    cam.write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\nTr: 2 0 0 0 0 2 0 0 0 0 2 0\n")
+    with pytest.raises(ReaderError, match=r"line 2: 'Tr' is not a rotation \(max \|R\^T R - I\| = 3, det = 8\)"):
+        KittiRecording(d, truth_t0_s=1.0)
+    # the odometry layout's calib.txt goes through the same check
+    seq = _odometry_folder(tmp_path / "odo")
+    (seq / "calib.txt").write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\nTr: 0 0 0 0 0 0 0 0 0 0 0 0\n")
+    with pytest.raises(ReaderError, match=r"calib.txt: line 2: 'Tr' is not a rotation"):
+        KittiRecording(seq)
+
+
+def test_a_pose_whose_rotation_is_not_one_is_an_error_naming_the_line(tmp_path):
+    d = _shared_folder(tmp_path / "k")
+    poses = d / "KITTI_00_gt_poses_evo.txt"
+    _set_line(poses, 2, "0 0 0 1 0 0 0 2 0 0 0 3")  # before: silently the identity rotation
+    with pytest.raises(ReaderError) as ei:
+        KittiRecording(d, truth_t0_s=1.0)
+    assert str(ei.value) == (
+        f"{poses}: ground-truth poses: line 2: the 3x3 block is not a rotation (max |R^T R - I| = 1, det = 0)"
+    )
