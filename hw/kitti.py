@@ -110,7 +110,7 @@ def read_imu_metadata(folder: str | Path) -> dict[str, float] | None:
     path = Path(folder) / SHARED_IMU_METADATA
     if not path.is_file():
         return None
-    lines = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
+    lines = [ln.split() for ln in _read_text(path, "IMU metadata").splitlines() if ln.strip()]
     if len(lines) < 2 or len(lines[0]) != len(lines[1]):
         raise ReaderError(f"{path}: expected a header line and one line of values")
     try:
@@ -148,6 +148,16 @@ def _need(path: Path, what: str) -> Path:
     return path
 
 
+def _read_text(path: Path, what: str) -> str:
+    """A KITTI text file's contents; binary bytes in it are an error naming the line and byte offset."""
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data.count(b"\n", 0, err.start) + 1
+        raise ReaderError(f"{path}: cannot parse {what}: line {line} (byte {err.start}) is not UTF-8 text") from None
+
+
 def _loadtxt(path: Path, what: str, n_cols: int | None = None, skipped=None, stream: str = "", **kw) -> np.ndarray:
     """A whitespace- (or ``delimiter``-) separated table of numbers. A row that is not ``n_cols`` numbers (a line
     cut short, a damaged field, NaN or inf) is counted in ``skipped`` under ``stream`` and dropped when ``skipped``
@@ -162,10 +172,7 @@ def _loadtxt(path: Path, what: str, n_cols: int | None = None, skipped=None, str
         pass
     # The slow path, only for a file with a bad row: find it, and drop (count) it where that is allowed.
     skip, delim = int(kw.get("skiprows", 0)), kw.get("delimiter")
-    try:
-        lines = path.read_text().splitlines()
-    except UnicodeDecodeError as err:
-        raise ReaderError(f"{path}: cannot parse {what}: byte {err.start} is not UTF-8 text") from None
+    lines = _read_text(path, what).splitlines()
     rows, width = [], n_cols
     for no, line in enumerate(lines[skip:], start=skip + 1):
         if not line.strip():
@@ -216,7 +223,7 @@ def _read_calib(path: Path) -> tuple[dict[str, np.ndarray], dict[str, int]]:
     """KITTI ``key: v v v`` calibration file into arrays (non-numeric values skipped), and the line of each key."""
     out: dict[str, np.ndarray] = {}
     where: dict[str, int] = {}
-    for lineno, line in enumerate(_need(path, "calibration").read_text().splitlines(), 1):
+    for lineno, line in enumerate(_read_text(_need(path, "calibration"), "calibration").splitlines(), 1):
         if ":" not in line or line.lstrip().startswith("#"):
             continue
         key, val = line.split(":", 1)
@@ -299,10 +306,18 @@ def _T_cam0_velo(path: Path, notes: list[str]) -> np.ndarray:
     return KITTI_TR_SEQ00_02.copy()
 
 
+def _frame_indices(files: list[Path], example: str) -> np.ndarray:
+    """The frame index of each scan file from its name (``example``); a file named otherwise is an error."""
+    bad = [f.name for f in files if not f.stem.isdigit()]
+    if bad:
+        raise ReaderError(f"{files[0].parent}: scan file {bad[0]} is not named by its frame index ({example})")
+    return np.array([int(f.stem) for f in files])
+
+
 def _parse_kitti_stamps(path: Path) -> np.ndarray:
     """KITTI raw ``YYYY-MM-DD HH:MM:SS.fffffffff`` lines -> int64 ns since the epoch (taken as UTC), exact."""
     out = []
-    for lineno, line in enumerate(_need(path, "timestamps").read_text().splitlines(), 1):
+    for lineno, line in enumerate(_read_text(_need(path, "timestamps"), "timestamps").splitlines(), 1):
         line = line.strip()
         if not line:
             continue
@@ -549,10 +564,7 @@ class KittiRecording(Recording):
 
     def _add_frame_scans(self, stream: str, scans: list[Path], t_frame: np.ndarray, times_name: str) -> None:
         """Scans named by frame index (``000042.bin``), centred on their frame time (``t_frame`` ns)."""
-        bad = [f.name for f in scans if not f.stem.isdigit()]
-        if bad:
-            raise ReaderError(f"{scans[0].parent}: scan file {bad[0]} is not named by its frame index (000042.bin)")
-        idx = np.array([int(f.stem) for f in scans])
+        idx = _frame_indices(scans, "000042.bin")
         if idx.max() >= t_frame.shape[0]:
             raise ReaderError(f"{scans[-1]}: scan index {idx.max()} has no time in {times_name}")
         half = np.int64(round(self.scan_period_s * 0.5e9))
@@ -625,7 +637,7 @@ class KittiRecording(Recording):
                 else:
                     t0 = _parse_kitti_stamps(mid_f) - np.int64(round(self.scan_period_s * 0.5e9))
                     period = np.full(t0.shape, self.scan_period_s)
-                idx = np.array([int(f.stem) for f in files])
+                idx = _frame_indices(files, "0000000042.bin")
                 if idx.max() >= t0.shape[0]:
                     raise ReaderError(f"{files[-1]}: scan index {idx.max()} has no timestamp in {velo_dir}")
                 self._add_scans("velodyne_points", files, t0[idx], period[idx])

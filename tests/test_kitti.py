@@ -413,3 +413,79 @@ def test_a_pose_whose_rotation_is_not_one_is_an_error_naming_the_line(tmp_path):
     assert str(ei.value) == (
         f"{poses}: ground-truth poses: line 2: the 3x3 block is not a rotation (max |R^T R - I| = 1, det = 0)"
     )
+
+
+# one real OXTS row (KITTI raw 2011_09_26_drive_0001 oxts/data/0000000000.txt): lat lon alt roll pitch yaw vn ve vf
+# vl vu ax ay az af al au wx wy wz wf wl wu pos_accuracy vel_accuracy navstat numsats posmode velmode orimode
+OXTS_ROW = (
+    "49.015003823272 8.4342971002335 116.43032836914 0.035752 0.00903 -2.6087069803847 -6.811441479104 "
+    "-11.275641809511 13.172716663769 -0.12475264293164 -0.032919903047354 -0.44519814607457 0.042957369847256 "
+    "10.209865300506 -0.34030092211055 -0.31686915378551 10.209117821189 0.0090951755733632 -0.023140741253985 "
+    "-0.017909034508194 0.0089018002187228 -0.022495299354602 -0.018809330937153 0.027658633371879 "
+    "0.012727922061358 4 11 6 6 6"
+)
+RAW_T0_NS = 1_317_042_145_964_389_445  # 2011-09-26 13:02:25.964389445
+
+
+def _stamp(t_ns: int) -> str:
+    import datetime as dt
+
+    day = dt.datetime.fromtimestamp(t_ns // 1_000_000_000, dt.UTC)
+    return f"{day:%Y-%m-%d %H:%M:%S}.{t_ns % 1_000_000_000:09d}"
+
+
+def _raw_drive(root: Path, n_oxts: int = 3, n_scans: int = 2) -> Path:
+    """A KITTI raw drive built from synthetic data: ``n_oxts`` OXTS rows 0.1 s apart (1.1 m north each) and
+    ``n_scans`` scans (0.103 s sweeps starting 0.05 s before each row), with an IMU-to-velodyne calibration."""
+    drive = root / "2011_09_26_drive_0001_sync"
+    (drive / "oxts" / "data").mkdir(parents=True)
+    (root / "calib_imu_to_velo.txt").write_text("R: 1 0 0 0 1 0 0 0 1\nT: -0.81 0.32 -0.80\n")
+    for i in range(n_oxts):
+        vals = OXTS_ROW.split()
+        vals[0] = repr(float(vals[0]) + 1e-5 * i)
+        (drive / "oxts" / "data" / f"{i:010d}.txt").write_text(" ".join(vals) + "\n")
+    t = [RAW_T0_NS + i * 100_000_000 for i in range(max(n_oxts, n_scans))]
+    (drive / "oxts" / "timestamps.txt").write_text("".join(_stamp(x) + "\n" for x in t[:n_oxts]))
+    velo = drive / "velodyne_points"
+    for name, shift in (("timestamps_start", -50_000_000), ("timestamps", 1_500_000), ("timestamps_end", 53_000_000)):
+        (velo / "data").mkdir(parents=True, exist_ok=True)
+        (velo / f"{name}.txt").write_text("".join(_stamp(x + shift) + "\n" for x in t[:n_scans]))
+    for i in range(n_scans):
+        _write_scan(velo / "data" / f"{i:010d}.bin", 300, i)
+    return drive
+
+
+def _kinds(rec) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for r in rec:
+        out[type(r).__name__] = out.get(type(r).__name__, 0) + 1
+    return out
+
+
+def test_raw_scan_not_named_by_its_index_and_binary_text_name_the_file(tmp_path):
+    drive = _raw_drive(tmp_path)
+    with KittiRecording(drive) as rec:
+        assert _kinds(rec) == {"ImuSample": 3, "GnssFix": 3, "PoseStamped": 3, "LidarScan": 2}
+        assert not rec.skipped
+    velo = drive / "velodyne_points"
+    (velo / "data" / "0000000001.bin").rename(velo / "data" / "scan_b.bin")  # before: int() ValueError traceback
+    with pytest.raises(ReaderError) as ei:
+        KittiRecording(drive)
+    assert str(ei.value) == (
+        f"{velo / 'data'}: scan file scan_b.bin is not named by its frame index (0000000042.bin)"
+    )
+    (velo / "data" / "scan_b.bin").rename(velo / "data" / "0000000001.bin")
+    # before: UnicodeDecodeError tracebacks
+    stamps = drive / "oxts" / "timestamps.txt"
+    good = stamps.read_bytes()
+    stamps.write_bytes(good[:40] + b"\x97\xff" + good[42:])
+    with pytest.raises(ReaderError) as ei:
+        KittiRecording(drive)
+    assert str(ei.value) == f"{stamps}: cannot parse timestamps: line 2 (byte 40) is not UTF-8 text"
+    stamps.write_bytes(good)
+    (velo / "timestamps_end.txt").write_bytes(b"\x00\x97" * 20)
+    with pytest.raises(ReaderError, match=r"timestamps_end.txt: cannot parse timestamps: line 1 \(byte 1\)"):
+        KittiRecording(drive)
+    (tmp_path / "calib_imu_to_velo.txt").write_bytes(b"R: 1 0 0 0 1 0 0 0 1\nT: \xe9\n")
+    with pytest.raises(ReaderError, match=r"calib_imu_to_velo.txt: cannot parse calibration: line 2 \(byte 24\)"):
+        KittiRecording(drive)
