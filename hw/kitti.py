@@ -616,16 +616,20 @@ class KittiRecording(Recording):
             if len(files) != len(t):
                 raise ReaderError(f"{oxts_dir / 'timestamps.txt'}: {len(t)} stamps but {len(files)} files in oxts/data")
             if files:
-                rows = []
-                for f in files:
-                    vals = f.read_text().split()
-                    if len(vals) < 25:
-                        raise ReaderError(f"{f}: {len(vals)} values, expected 30 (see oxts/dataformat.txt)")
+                # One file is one OXTS sample: one that is not (at least the 25 used) numbers is counted and dropped.
+                rows = np.full((len(files), 30), np.nan)
+                parsed = np.zeros(len(files), bool)
+                for i, f in enumerate(files):
                     try:
-                        rows.append([float(v) for v in vals[:30]])
-                    except ValueError as err:
-                        raise ReaderError(f"{f}: {err}") from err
-                self._add_oxts(np.array(rows), t)
+                        vals = [float(v) for v in f.read_bytes().decode("utf-8").split()[:30]]
+                    except (UnicodeDecodeError, ValueError):
+                        continue
+                    if len(vals) >= 25:  # the last 5 (navstat .. orimode) are not used
+                        rows[i, : len(vals)] = vals
+                        parsed[i] = True
+                if not parsed.any():
+                    raise ReaderError(f"{oxts_dir / 'data'}: no file of 30 numbers (see oxts/dataformat.txt)")
+                self._add_oxts(rows, t, parsed)
         velo_dir = p / "velodyne_points"
         if velo_dir.is_dir() and self._want("lidar"):
             files = sorted((velo_dir / "data").glob("*.bin"))
@@ -642,7 +646,19 @@ class KittiRecording(Recording):
                     raise ReaderError(f"{files[-1]}: scan index {idx.max()} has no timestamp in {velo_dir}")
                 self._add_scans("velodyne_points", files, t0[idx], period[idx])
 
-    def _add_oxts(self, rows: np.ndarray, t: np.ndarray) -> None:
+    def _oxts_rows(self, stream: str, parsed: np.ndarray, rows: np.ndarray, cols: list[int], geo: bool) -> np.ndarray:
+        """Indices of the rows ``stream`` can use: parsed, ``cols`` finite and (``geo``) lat/lon in range; the
+        others are counted by reason (a damaged value loses only the records made from it)."""
+        finite = parsed & np.isfinite(rows[:, cols]).all(axis=1)
+        ok = finite & (np.abs(rows[:, 0]) <= 90.0) & (np.abs(rows[:, 1]) <= 180.0) if geo else finite
+        for n, reason in ((~parsed, "malformed rows"), (parsed & ~finite, "rows with non-finite values"),
+                          (finite & ~ok, "rows with latitude/longitude out of range")):
+            if n.any():
+                self.skipped.skip(stream, reason, int(n.sum()))
+        return np.flatnonzero(ok)
+
+    def _add_oxts(self, rows: np.ndarray, t: np.ndarray, parsed: np.ndarray) -> None:
+        """IMU, GPS and OXTS-pose streams from the (N, 30) oxts rows at ``t`` (ns); ``parsed``: rows that read."""
         import pymap3d
 
         lat, lon, alt = rows[:, 0], rows[:, 1], rows[:, 2]
@@ -655,13 +671,15 @@ class KittiRecording(Recording):
         if self._want("imu"):
             from hw.bag_writer import quat_wxyz_from_rotation
 
-            q = np.array([quat_wxyz_from_rotation(r) for r in R])
-            self._add_imu("oxts", t, rows[:, 11:14].copy(), rows[:, 17:20].copy(), q)
+            i = self._oxts_rows("oxts", parsed, rows, [3, 4, 5, 11, 12, 13, 17, 18, 19], geo=False)
+            q = np.array([quat_wxyz_from_rotation(r) for r in R[i]])
+            self._add_imu("oxts", t[i], rows[i, 11:14], rows[i, 17:20], q)
         if self._want("gnss"):
+            g = self._oxts_rows("oxts_gps", parsed, rows, [0, 1, 2], geo=True)
             acc = rows[:, 23]
 
             def gen_gps() -> Iterator[Record]:
-                for i in range(len(t)):
+                for i in g:
                     s2 = float(acc[i]) ** 2 if np.isfinite(acc[i]) and acc[i] > 0 else 4.0
                     yield GnssFix(
                         t_ns=int(t[i]),
@@ -671,16 +689,18 @@ class KittiRecording(Recording):
                         position_covariance_m2=np.diag([s2, s2, 4.0 * s2]),
                     )
 
-            self._streams["oxts_gps"] = ("gnss", len(t), gen_gps)
+            self._streams["oxts_gps"] = ("gnss", len(g), gen_gps)
         if self._want("truth"):
-            e, n, u = pymap3d.geodetic2enu(lat, lon, alt, lat[0], lon[0], alt[0])
-            X = np.tile(np.eye(4), (len(t), 1, 1))
-            X[:, :3, :3] = R
-            X[:, :3, 3] = np.stack([e, n, u], axis=1)
-            X = np.linalg.inv(X[0])[None] @ X
-            X = _orthonormalise(X)
-            X[0] = np.eye(4)
-            self._add_truth("oxts_pose", t, X)
+            k = self._oxts_rows("oxts_pose", parsed, rows, [0, 1, 2, 3, 4, 5], geo=True)
+            if k.size:  # world = the first usable pose
+                e, n, u = pymap3d.geodetic2enu(lat[k], lon[k], alt[k], lat[k[0]], lon[k[0]], alt[k[0]])
+                X = np.tile(np.eye(4), (k.size, 1, 1))
+                X[:, :3, :3] = R[k]
+                X[:, :3, 3] = np.stack([e, n, u], axis=1)
+                X = np.linalg.inv(X[0])[None] @ X
+                X = _orthonormalise(X)
+                X[0] = np.eye(4)
+                self._add_truth("oxts_pose", t[k], X)
 
     # -- API -------------------------------------------------------------------------------------------------
 

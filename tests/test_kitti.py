@@ -489,3 +489,62 @@ def test_raw_scan_not_named_by_its_index_and_binary_text_name_the_file(tmp_path)
     (tmp_path / "calib_imu_to_velo.txt").write_bytes(b"R: 1 0 0 0 1 0 0 0 1\nT: \xe9\n")
     with pytest.raises(ReaderError, match=r"calib_imu_to_velo.txt: cannot parse calibration: line 2 \(byte 24\)"):
         KittiRecording(drive)
+
+
+def _set_oxts(drive: Path, i: int, col: int | None = None, value: str = "", raw: bytes | None = None) -> None:
+    f = drive / "oxts" / "data" / f"{i:010d}.txt"
+    if raw is not None:
+        f.write_bytes(raw)
+        return
+    vals = f.read_text().split()
+    vals[col] = value
+    f.write_text(" ".join(vals) + "\n")
+
+
+def test_raw_damaged_oxts_rows_are_counted_and_dropped_from_the_streams_that_use_them(tmp_path):
+    """One oxts/data file is one sample: a bad value loses the records made from it, counted by stream and reason
+    (before: numpy's SVD traceback for a NaN angle, a record error naming no file after the table for NaN
+    lat/accel or lat 999, a UnicodeDecodeError traceback for binary bytes)."""
+    cases = [
+        ("roll_nan", 1, 3, "nan", {"oxts": 1, "oxts_pose": 1}, "rows with non-finite values"),
+        ("accel_nan", 1, 11, "nan", {"oxts": 1}, "rows with non-finite values"),
+        ("gyro_inf", 1, 19, "-inf", {"oxts": 1}, "rows with non-finite values"),
+        ("lat_nan", 1, 0, "nan", {"oxts_gps": 1, "oxts_pose": 1}, "rows with non-finite values"),
+        ("lat_999", 1, 0, "999", {"oxts_gps": 1, "oxts_pose": 1}, "rows with latitude/longitude out of range"),
+        ("lon_-200", 1, 1, "-200", {"oxts_gps": 1, "oxts_pose": 1}, "rows with latitude/longitude out of range"),
+        ("text", 1, 5, "yaw?", {"oxts": 1, "oxts_gps": 1, "oxts_pose": 1}, "malformed rows"),
+    ]
+    for name, row, col, value, lost, reason in cases:
+        drive = _raw_drive(tmp_path / name, n_scans=0)
+        _set_oxts(drive, row, col, value)
+        with KittiRecording(drive) as rec:
+            recs = list(rec)
+            assert dict(rec.skipped) == {(s, reason): n for s, n in lost.items()}, name
+            counts = {s.name: s.count for s in rec.streams()}
+        assert counts == {s: 3 - lost.get(s, 0) for s in ("oxts", "oxts_gps", "oxts_pose")}, name
+        for kind, stream in ((ImuSample, "oxts"), (GnssFix, "oxts_gps"), (PoseStamped, "oxts_pose")):
+            t = [r.t_ns for r in recs if isinstance(r, kind)]
+            want = [RAW_T0_NS + i * 100_000_000 for i in range(3) if not (stream in lost and i == row)]
+            assert t == want, (name, stream)
+    # binary bytes, a file cut short: the whole sample; 25..29 numbers (the unused status fields missing) are read
+    drive = _raw_drive(tmp_path / "files", n_scans=0)
+    _set_oxts(drive, 0, raw=b"\x97\x00\xff" * 40)
+    _set_oxts(drive, 1, raw=OXTS_ROW[:60].encode())
+    _set_oxts(drive, 2, raw=" ".join(OXTS_ROW.split()[:27]).encode())
+    with KittiRecording(drive) as rec:
+        recs = list(rec)
+        assert dict(rec.skipped) == {(s, "malformed rows"): 2 for s in ("oxts", "oxts_gps", "oxts_pose")}
+    assert _kinds(recs) == {"ImuSample": 1, "GnssFix": 1, "PoseStamped": 1}
+    # the first pose damaged: world is the first usable one
+    drive = _raw_drive(tmp_path / "first", n_scans=0)
+    _set_oxts(drive, 0, 4, "nan")
+    with KittiRecording(drive, kinds=["truth"]) as rec:
+        truth = list(rec)
+        assert dict(rec.skipped) == {("oxts_pose", "rows with non-finite values"): 1}  # only the streams read
+    assert [p.t_ns for p in truth] == [RAW_T0_NS + 100_000_000, RAW_T0_NS + 200_000_000]
+    np.testing.assert_array_equal(truth[0].T_world_body, np.eye(4))
+    assert abs(np.linalg.norm(truth[1].position_m) - 1.112) < 0.01  # 1e-5 deg of latitude
+    for i in range(3):
+        _set_oxts(drive, i, raw=b"")
+    with pytest.raises(ReaderError, match=r"oxts/data: no file of 30 numbers \(see oxts/dataformat.txt\)"):
+        KittiRecording(drive)
