@@ -332,6 +332,31 @@ def _parse_kitti_stamps(path: Path) -> np.ndarray:
     return np.asarray(out, dtype=np.int64)
 
 
+def _in_sequence(t: np.ndarray) -> np.ndarray:
+    """Mask of the stamps that are in time order: the longest strictly increasing subsequence of ``t`` (of those,
+    the one spanning the least time), so that a stamp set back, or thrown ahead of the ones after it, is the one
+    dropped, not every stamp after it."""
+    if np.all(np.diff(t) > 0):
+        return np.ones(len(t), bool)
+    n = len(t)
+    length = np.ones(n, np.int64)  # of the best increasing run ending at each stamp
+    first = t.copy()  # its first stamp
+    prev = np.full(n, -1)
+    for i in range(1, n):
+        j = np.flatnonzero(t[:i] < t[i])
+        if j.size:
+            longest = j[length[j] == length[j].max()]
+            b = longest[np.argmax(first[longest])]
+            length[i], first[i], prev[i] = length[b] + 1, first[b], b
+    ends = np.flatnonzero(length == length.max())
+    i = int(ends[np.argmin(t[ends] - first[ends])])
+    keep = np.zeros(n, bool)
+    while i >= 0:
+        keep[i] = True
+        i = int(prev[i])
+    return keep
+
+
 def kitti_scan_to_lidar_scan(
     points: np.ndarray, t_start_ns: int, period_s: float = SCAN_PERIOD_S
 ) -> tuple[LidarScan | None, int]:
@@ -629,7 +654,7 @@ class KittiRecording(Recording):
                         parsed[i] = True
                 if not parsed.any():
                     raise ReaderError(f"{oxts_dir / 'data'}: no file of 30 numbers (see oxts/dataformat.txt)")
-                self._add_oxts(rows, t, parsed)
+                self._add_oxts(rows, t, parsed, _in_sequence(t))
         velo_dir = p / "velodyne_points"
         if velo_dir.is_dir() and self._want("lidar"):
             files = sorted((velo_dir / "data").glob("*.bin"))
@@ -646,19 +671,23 @@ class KittiRecording(Recording):
                     raise ReaderError(f"{files[-1]}: scan index {idx.max()} has no timestamp in {velo_dir}")
                 self._add_scans("velodyne_points", files, t0[idx], period[idx])
 
-    def _oxts_rows(self, stream: str, parsed: np.ndarray, rows: np.ndarray, cols: list[int], geo: bool) -> np.ndarray:
-        """Indices of the rows ``stream`` can use: parsed, ``cols`` finite and (``geo``) lat/lon in range; the
-        others are counted by reason (a damaged value loses only the records made from it)."""
+    def _oxts_rows(self, stream: str, in_seq: np.ndarray, parsed: np.ndarray, rows: np.ndarray, cols: list[int],
+                   geo: bool) -> np.ndarray:
+        """Indices of the rows ``stream`` can use: stamped in sequence, parsed, ``cols`` finite and (``geo``) lat/lon
+        in range; the others are counted by reason (a bad value loses only the records made from it)."""
+        parsed = in_seq & parsed
         finite = parsed & np.isfinite(rows[:, cols]).all(axis=1)
         ok = finite & (np.abs(rows[:, 0]) <= 90.0) & (np.abs(rows[:, 1]) <= 180.0) if geo else finite
-        for n, reason in ((~parsed, "malformed rows"), (parsed & ~finite, "rows with non-finite values"),
+        for n, reason in ((~in_seq, "out-of-order stamps"), (in_seq & ~parsed, "malformed rows"),
+                          (parsed & ~finite, "rows with non-finite values"),
                           (finite & ~ok, "rows with latitude/longitude out of range")):
             if n.any():
                 self.skipped.skip(stream, reason, int(n.sum()))
         return np.flatnonzero(ok)
 
-    def _add_oxts(self, rows: np.ndarray, t: np.ndarray, parsed: np.ndarray) -> None:
-        """IMU, GPS and OXTS-pose streams from the (N, 30) oxts rows at ``t`` (ns); ``parsed``: rows that read."""
+    def _add_oxts(self, rows: np.ndarray, t: np.ndarray, parsed: np.ndarray, in_seq: np.ndarray) -> None:
+        """IMU, GPS and OXTS-pose streams from the (N, 30) oxts rows at ``t`` (ns); ``parsed``: rows that read,
+        ``in_seq``: rows whose stamp is in sequence (see _in_sequence)."""
         import pymap3d
 
         lat, lon, alt = rows[:, 0], rows[:, 1], rows[:, 2]
@@ -671,11 +700,11 @@ class KittiRecording(Recording):
         if self._want("imu"):
             from hw.bag_writer import quat_wxyz_from_rotation
 
-            i = self._oxts_rows("oxts", parsed, rows, [3, 4, 5, 11, 12, 13, 17, 18, 19], geo=False)
+            i = self._oxts_rows("oxts", in_seq, parsed, rows, [3, 4, 5, 11, 12, 13, 17, 18, 19], geo=False)
             q = np.array([quat_wxyz_from_rotation(r) for r in R[i]])
             self._add_imu("oxts", t[i], rows[i, 11:14], rows[i, 17:20], q)
         if self._want("gnss"):
-            g = self._oxts_rows("oxts_gps", parsed, rows, [0, 1, 2], geo=True)
+            g = self._oxts_rows("oxts_gps", in_seq, parsed, rows, [0, 1, 2], geo=True)
             acc = rows[:, 23]
 
             def gen_gps() -> Iterator[Record]:
@@ -691,7 +720,7 @@ class KittiRecording(Recording):
 
             self._streams["oxts_gps"] = ("gnss", len(g), gen_gps)
         if self._want("truth"):
-            k = self._oxts_rows("oxts_pose", parsed, rows, [0, 1, 2, 3, 4, 5], geo=True)
+            k = self._oxts_rows("oxts_pose", in_seq, parsed, rows, [0, 1, 2, 3, 4, 5], geo=True)
             if k.size:  # world = the first usable pose
                 e, n, u = pymap3d.geodetic2enu(lat[k], lon[k], alt[k], lat[k[0]], lon[k[0]], alt[k[0]])
                 X = np.tile(np.eye(4), (k.size, 1, 1))

@@ -548,3 +548,24 @@ def test_raw_damaged_oxts_rows_are_counted_and_dropped_from_the_streams_that_use
         _set_oxts(drive, i, raw=b"")
     with pytest.raises(ReaderError, match=r"oxts/data: no file of 30 numbers \(see oxts/dataformat.txt\)"):
         KittiRecording(drive)
+
+
+def test_raw_oxts_stamps_out_of_sequence_are_counted_and_dropped(tmp_path):
+    """Before: one oxts stamp set 60 s back was sorted to the front: 'over 60.100 s', nothing skipped."""
+    step = 100_000_000
+    cases = [
+        ("back", [0, -60_000_000_000, 2 * step, 3 * step], [0, 2 * step, 3 * step]),
+        ("ahead_first", [60_000_000_000, step, 2 * step, 3 * step], [step, 2 * step, 3 * step]),
+        ("ahead", [0, step, 60_000_000_000, 3 * step], [0, step, 3 * step]),
+        ("repeated", [0, step, step, 3 * step], [0, step, 3 * step]),
+    ]
+    for name, stamps, kept in cases:
+        drive = _raw_drive(tmp_path / name, n_oxts=4, n_scans=0)
+        (drive / "oxts" / "timestamps.txt").write_text("".join(_stamp(RAW_T0_NS + s) + "\n" for s in stamps))
+        with KittiRecording(drive) as rec:
+            recs = list(rec)
+            assert dict(rec.skipped) == {(s, "out-of-order stamps"): 1 for s in ("oxts", "oxts_gps", "oxts_pose")}
+        for kind in (ImuSample, GnssFix, PoseStamped):
+            assert [r.t_ns - RAW_T0_NS for r in recs if isinstance(r, kind)] == kept, (name, kind)
+        truth = [r for r in recs if isinstance(r, PoseStamped)]
+        np.testing.assert_array_equal(truth[0].T_world_body, np.eye(4))
