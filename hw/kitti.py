@@ -662,13 +662,24 @@ class KittiRecording(Recording):
                 start_f, end_f, mid_f = (velo_dir / f"timestamps{s}.txt" for s in ("_start", "_end", ""))
                 if start_f.exists() and end_f.exists():
                     t0, t1 = _parse_kitti_stamps(start_f), _parse_kitti_stamps(end_f)
-                    period = np.where(t1 > t0, (t1 - t0) * 1e-9, self.scan_period_s)
+                    if t1.shape != t0.shape:
+                        raise ReaderError(f"{end_f}: {len(t1)} stamps but {start_f.name} has {len(t0)}")
+                    sweep = (t1 - t0) * 1e-9
+                    # A spinning lidar's sweep is about one revolution (KITTI: 0.103 s at 10 Hz): an end stamp
+                    # outside half to two revolutions after the start is damaged, and the nominal period is used.
+                    plausible = (sweep >= 0.5 * self.scan_period_s) & (sweep <= 2.0 * self.scan_period_s)
+                    period = np.where(plausible, sweep, self.scan_period_s)
                 else:
                     t0 = _parse_kitti_stamps(mid_f) - np.int64(round(self.scan_period_s * 0.5e9))
                     period = np.full(t0.shape, self.scan_period_s)
+                    plausible = np.ones(t0.shape, bool)
                 idx = _frame_indices(files, "0000000042.bin")
                 if idx.max() >= t0.shape[0]:
                     raise ReaderError(f"{files[-1]}: scan index {idx.max()} has no timestamp in {velo_dir}")
+                n_bad = int(np.count_nonzero(~plausible[idx]))
+                if n_bad:
+                    self.skipped.skip("velodyne_points", "scans with an implausible start-to-end time "
+                                      "(point times from the nominal period)", n_bad)
                 self._add_scans("velodyne_points", files, t0[idx], period[idx])
 
     def _oxts_rows(self, stream: str, in_seq: np.ndarray, parsed: np.ndarray, rows: np.ndarray, cols: list[int],

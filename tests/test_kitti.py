@@ -569,3 +569,28 @@ def test_raw_oxts_stamps_out_of_sequence_are_counted_and_dropped(tmp_path):
             assert [r.t_ns - RAW_T0_NS for r in recs if isinstance(r, kind)] == kept, (name, kind)
         truth = [r for r in recs if isinstance(r, PoseStamped)]
         np.testing.assert_array_equal(truth[0].T_world_body, np.eye(4))
+
+
+def test_raw_scan_with_an_implausible_end_stamp_is_counted_and_timed_by_the_nominal_period(tmp_path):
+    """Before: an end stamp an hour after the start spread scan 1's points over 3600.1 s, nothing reported (and one
+    before the start fell back to the nominal period silently)."""
+    drive = _raw_drive(tmp_path, n_oxts=0, n_scans=4)
+    velo = drive / "velodyne_points"
+    start = [RAW_T0_NS - 50_000_000 + i * 100_000_000 for i in range(4)]
+    end = [t + 103_000_000 for t in start]
+    end[1] += 3600 * 10**9
+    end[2] = start[2] - 1_000_000
+    end[3] = start[3] + 210_000_000  # 2.1 revolutions of the 0.1 s nominal period
+    (velo / "timestamps_end.txt").write_text("".join(_stamp(t) + "\n" for t in end))
+    shutil.rmtree(drive / "oxts")
+    with KittiRecording(drive) as rec:
+        scans = list(rec)
+        reason = "scans with an implausible start-to-end time (point times from the nominal period)"
+        assert dict(rec.skipped) == {("velodyne_points", reason): 3}
+    assert [s.t_ns for s in scans] == start
+    spans = [s.t_offset_ns.max() for s in scans]
+    assert 0.09e9 < spans[0] < 0.103e9  # the real sweep time (0.103 s) where it is plausible
+    assert all(0.09e9 < x < 0.1e9 for x in spans[1:])
+    (velo / "timestamps_end.txt").write_text("".join(_stamp(t) + "\n" for t in end[:3]))
+    with pytest.raises(ReaderError, match="timestamps_end.txt: 3 stamps but timestamps_start.txt has 4"):
+        KittiRecording(drive)
