@@ -424,6 +424,12 @@ class KittiRecording(Recording):
 
     options: truth_t0_s (46535.00, shared layout), gnss_origin_lla (shared layout), time_offset_s (0.0,
     odometry layout), scan_period_s (0.1), sequence (odometry root).
+
+    Bad input: a damaged sample (an IMU/GPS row, an oxts/data file, an oxts stamp out of sequence, a truncated
+    scan) is counted in ``skipped`` and dropped from the streams made from it; a raw scan whose end stamp is not
+    within half to two revolutions of its start is counted and timed by ``scan_period_s``. What the rest lines up
+    with (poses, truth/frame times, which must be finite and increase; calibration, which must be finite and a
+    rotation to ``ROTATION_TOL``; timestamp files; file names) raises :class:`ReaderError` naming file and line.
     """
 
     def __init__(
