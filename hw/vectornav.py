@@ -640,6 +640,10 @@ def packet_to_records(
                     if ky in f:
                         q = q_wxyz_enu_flu(ypr_to_R_ned_frd(f[ky]))
                         break
+            if ky_used := next((k for k in ("attitude.YawPitchRoll", "common.YawPitchRoll") if k in f), None):
+                _check_ranges(f[ka], f[kg], f[ky_used])
+            else:
+                _check_ranges(f[ka], f[kg])
             out.append(("imu", ImuSample(t, frd_to_flu(f[ka]), frd_to_flu(f[kg]), q)))
             break
     for g in ("gnss1", "gnss2"):
@@ -738,12 +742,33 @@ def parse_ascii(sentence: str) -> VnAsciiMessage:
     return VnAsciiMessage(kind, values)
 
 
+# Beyond what a VN-100/200/300 can report (accelerometer +-16 g, gyro +-2000 deg/s, with a margin; angles in their
+# ranges): a sentence or packet with a checksum that passes but a value beyond these is damage, not a measurement.
+MAX_ACCEL_MPS2 = 20.0 * 9.80665
+MAX_GYRO_RADPS = float(np.deg2rad(2200.0))
+
+
+def _check_ranges(accel, gyro, ypr_deg=None) -> None:
+    """DecodeError when an accelerometer, gyro or yaw/pitch/roll value is beyond the sensor's range."""
+    a, w = np.abs(np.asarray(accel, dtype=np.float64)), np.abs(np.asarray(gyro, dtype=np.float64))
+    if a.max() > MAX_ACCEL_MPS2:
+        raise DecodeError(f"acceleration {a.max():.6g} m/s^2 beyond the sensor's range (+-16 g)")
+    if w.max() > MAX_GYRO_RADPS:
+        raise DecodeError(f"angular rate {w.max():.6g} rad/s beyond the sensor's range (+-2000 deg/s)")
+    if ypr_deg is not None:
+        y, p, r = (abs(float(x)) for x in ypr_deg)
+        if y > 180.0 + 1e-3 or p > 90.0 + 1e-3 or r > 180.0 + 1e-3:
+            raise DecodeError(f"yaw/pitch/roll {tuple(float(x) for x in ypr_deg)} deg out of range")
+
+
 def ascii_to_record(msg: VnAsciiMessage, t_ns: int) -> ImuSample | None:
-    """The ImuSample of a $VNYMR / $VNQMR / $VNIMU sentence (None for $VNINS), converted to body FLU."""
+    """The ImuSample of a $VNYMR / $VNQMR / $VNIMU sentence (None for $VNINS), converted to body FLU; DecodeError
+    when a value is beyond the sensor's range."""
     if msg.kind not in ("VNYMR", "VNQMR", "VNIMU"):
         return None
     q = None
     v = msg.values
+    _check_ranges(msg.vec("Accel"), msg.vec("Gyro"), (v["Yaw"], v["Pitch"], v["Roll"]) if msg.kind == "VNYMR" else None)
     if msg.kind == "VNYMR":
         q = q_wxyz_enu_flu(ypr_to_R_ned_frd((v["Yaw"], v["Pitch"], v["Roll"])))
     elif msg.kind == "VNQMR":

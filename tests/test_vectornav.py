@@ -415,3 +415,20 @@ def test_leading_host_stamps_in_any_unit():
     assert _line_time_ns(f"{t // 1_000_000};") == t // 1_000_000 * 1_000_000
     assert _line_time_ns("1700000000 ") == 1_700_000_000_000_000_000
     assert _line_time_ns("12,") is None and _line_time_ns("$VNYMR") is None
+
+
+def test_values_beyond_the_sensors_range_are_counted_not_used(tmp_path):
+    """A checksum that passes does not make +999 deg of yaw or 1e7 m/s^2 a measurement."""
+    good = _sentence(YMR)
+    bad_yaw = _sentence(YMR.replace("+066.172", "+999.999"))
+    bad_acc = _sentence(YMR.replace("+00.558", "+9999999"))
+    bad_gyro = _sentence(YMR.replace("+00.037773", "+99.0"))
+    lines = [f"{1700000000 + i * 0.025:.4f},{s}" for i, s in enumerate([good, bad_yaw, good, bad_acc, bad_gyro, good])]
+    path = tmp_path / "vn.csv"
+    path.write_text("t,raw\n" + "\n".join(lines) + "\n")
+    rec = open_recording(path)
+    assert len(list(rec)) == 3
+    assert rec.skipped.summary() == "vn.csv: 3 sentences with invalid values"
+    assert "yaw/pitch/roll (999.999, 3.948, 2.132) deg out of range" in rec.errors[0]
+    assert "acceleration 1e+07 m/s^2 beyond the sensor's range" in rec.errors[1]
+    assert "angular rate 99 rad/s beyond the sensor's range" in rec.errors[2]
