@@ -161,7 +161,11 @@ class PredictiveConfig(_Strict):
         "but all NMACs 212 -> 214 (354, 366, 481, 517 new, crossings outside the envelope where small differences "
         "in the classes' sampled scores, 366: 0.16 against 0.14, decided against the inflated ranking), 1.7x the "
         "battery's time; with a dead band on the class scores or only among classes the inflated ranking ties, 292 "
-        "is not fixed; with constant-velocity futures mixed in, the same 214; not adopted",
+        "is not fixed; with constant-velocity futures mixed in, the same 214; not adopted. Session 24, a score "
+        "penalty of 0.3 on best-effort candidates that pass a close track on the other side than the previous "
+        "best-effort choice: 292 no longer flips (min separation 1.71 -> 1.90 m, still an NMAC: every candidate's "
+        "worst margin is then about -1.26 and the change penalty keeps the lateral escape at 1.6-2.0 m/s); seed 7, "
+        "1000: envelope NMACs 14 -> 15 (849 new, none fixed), LoWC 412 -> 409, dev p95 7.60 -> 7.67 m; not adopted",
     )
     best_effort_mean_weight: float = Field(
         0.2, ge=0,
