@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -373,6 +374,7 @@ class TlogMessage:
 
 TLOG_STAMP_GAP_S = 5.0  # the longest step of the first and last logger stamps that needs no confirmation
 TLOG_STAMP_VOTES = 4  # messages after each one that vote on its stamp
+_TLOG_RESYNC_S = 3 * 86400.0  # pymavlink's window for a logger stamp after bad bytes
 
 
 def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCounter | None = None
@@ -387,7 +389,9 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
     first one when the next ones follow it with no gap of more than ``TLOG_STAMP_GAP_S`` beyond their own span; the
     last one when its step is at most that or three times the step before it. A logger clock that steps back for
     good (most of the next stamps confirm it) cannot be put in order and raises :class:`ReaderError` naming the
-    message. Yielded stamps never decrease.
+    message. Yielded stamps never decrease. After bytes that frame nothing, the next stamp is searched for near the
+    stamps most of the last ``TLOG_STAMP_VOTES + 1`` messages agree on, so one damaged stamp (the first one too)
+    does not send that search through the rest of the file.
     """
     mavutil = _mavutil()
     p = Path(path)
@@ -403,7 +407,24 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
         raise ReaderError(f"{p}: cannot open as a MAVLink tlog: {err}") from err
     gap_ns = int(TLOG_STAMP_GAP_S * 1e9)
     step = 0  # the last step between two kept stamps, ns
-    anchor: list[float] = []  # the last sane logger stamp (s), for pymavlink's own resynchronisation
+    recent: list[float] = []  # the logger stamps (s) of the last messages read, for finding a stamp after bad bytes
+
+    def scan_timestamp(tbuf: bytes) -> float:
+        # pymavlink's own search, after bytes that framed nothing, slides byte by byte to the first 8 bytes that read
+        # as a stamp within 3 days of the last message's. A damaged last stamp (zeros, 0xff, the first one of the
+        # file) would send it through the rest of the file; here a stamp near any that most recent messages agree
+        # on is taken, and with fewer than two messages read (no majority to tell) the stamp at hand.
+        sane = [s for s in recent if 2 * sum(abs(s - r) <= _TLOG_RESYNC_S for r in recent) >= len(recent)]
+        while True:
+            t = struct.unpack(">Q", tbuf)[0] * 1e-6
+            if len(recent) < 2 or any(abs(t - s) <= _TLOG_RESYNC_S for s in sane):
+                return t
+            c = conn.f.read(1)
+            if len(c) != 1:
+                return t
+            tbuf = tbuf[1:] + c
+
+    conn.scan_timestamp = scan_timestamp
 
     def messages() -> Iterator[TlogMessage]:
         while True:
@@ -417,13 +438,12 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
             if kind.startswith("UNKNOWN_"):
                 skipped.skip("tlog", "unknown message ids (checksum not checkable)")
                 continue
-            if not anchor or abs(msg._timestamp - anchor[0]) <= 86400.0:
-                anchor[:] = [msg._timestamp]
-            else:
-                # A damaged stamp days away: pymavlink would take it as the reference for finding the next stamp
-                # after bad bytes, and then skip the whole rest of the file looking for one near it.
-                conn._last_timestamp = anchor[0]
+            recent.append(msg._timestamp)
+            del recent[: -(TLOG_STAMP_VOTES + 1)]
             yield TlogMessage(int(round(msg._timestamp * 1e9)), msg)
+
+    def follows(t: int, nxt: list[TlogMessage]) -> bool:
+        return nxt[0].t_ns - t <= gap_ns + (nxt[-1].t_ns - nxt[0].t_ns)
 
     try:
         window: list[TlogMessage] = []
@@ -445,7 +465,8 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
             t = m.t_ns
             in_order = 2 * sum(a.t_ns >= t for a in after) >= len(after)  # most of the next ones are not before it
             if last is None:  # the first message: the next ones follow it, and not after a gap of their own making
-                keep = not after or (in_order and after[0].t_ns - t <= gap_ns + (after[-1].t_ns - after[0].t_ns))
+                # (judged without the next one as well: a damaged second stamp must not take a good first one along)
+                keep = not after or (in_order and (follows(t, after) or (len(after) > 2 and follows(t, after[1:]))))
             elif t >= last:  # in order; the file's last message: a step no longer than the one before it allows
                 keep = in_order if after else t - last <= max(gap_ns, 3 * step)
             else:

@@ -193,6 +193,38 @@ def test_tlog_reader_counts_damage_and_keeps_its_stamps_in_order(tmp_path):
         read(good[:20] + [t - 4.0 for t in good[20:]])
 
 
+@pytest.mark.parametrize("stamp", [bytes(8), b"\xff" * 8])
+@pytest.mark.parametrize("junk_after", [None, 0, 1])
+def test_tlog_damaged_first_stamp_loses_only_the_first_message(tmp_path, stamp, junk_after):
+    from hw.recording import SkipCounter
+
+    t0 = 1.7e9
+    path = _write_tlog(tmp_path / "x.tlog", [t0 + 0.1 * k for k in range(40)], junk_after=junk_after)
+    data = bytearray(path.read_bytes())
+    data[0:8] = stamp  # the first logger stamp overwritten (the 8 bytes carry no checksum)
+    path.write_bytes(bytes(data))
+    sk = SkipCounter()
+    got = np.round([m.t_ns * 1e-9 - t0 for m in read_tlog(path, skipped=sk)], 3)
+    # before: the damaged first stamp became the reference for finding a stamp after bad bytes, and the search for
+    # one near it ran through the rest of the file (1 message read of 5499 in a real flight)
+    assert len(got) == 39 and got[0] == pytest.approx(0.1) and got[-1] == pytest.approx(3.9), (got, sk)
+    assert sk[("tlog", "logger stamps out of sequence")] == 1
+
+
+@pytest.mark.parametrize("wrong", [1e6, -1e6, 60.0])
+def test_tlog_damaged_second_stamp_does_not_take_the_first_message_along(tmp_path, wrong):
+    from hw.recording import SkipCounter
+
+    t0 = 1.7e9
+    stamps = [t0 + 0.1 * k for k in range(40)]
+    stamps[1] += wrong
+    sk = SkipCounter()
+    got = np.round([m.t_ns * 1e-9 - t0 for m in read_tlog(_write_tlog(tmp_path / "x.tlog", stamps), skipped=sk)], 3)
+    # before: the first message was judged by the second one's stamp alone and dropped with it
+    assert len(got) == 39 and got[0] == 0.0 and got[1] == pytest.approx(0.2)
+    assert sk == {("tlog", "logger stamps out of sequence"): 1}
+
+
 # ------------------------------------------------------------------------------------------- against the simulator
 def _pump(link: MavlinkLink, seconds: float, fn=None) -> None:
     t_end = time.monotonic() + seconds
