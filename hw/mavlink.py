@@ -391,14 +391,18 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
     good (most of the next stamps confirm it) cannot be put in order and raises :class:`ReaderError` naming the
     message. Yielded stamps never decrease. After bytes that frame nothing, the next stamp is searched for near the
     stamps most of the last ``TLOG_STAMP_VOTES + 1`` messages agree on, so one damaged stamp (the first one too)
-    does not send that search through the rest of the file.
+    does not send that search through the rest of the file. A file without any MAVLink message, or without one of
+    the asked ``types``, raises :class:`ReaderError` when it has been read (the latter listing the types it has).
     """
     mavutil = _mavutil()
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"tlog not found: {p}")
-    if p.stat().st_size and p.stat().st_size < 8 + 8:
-        raise ReaderError(f"{p}: too short for a MAVLink tlog ({p.stat().st_size} bytes)")
+    size = p.stat().st_size
+    if size == 0:
+        raise ReaderError(f"{p}: empty file (0 bytes), not a MAVLink tlog")
+    if size < 8 + 8:
+        raise ReaderError(f"{p}: too short for a MAVLink tlog ({size} bytes)")
     skipped = SkipCounter() if skipped is None else skipped
     try:
         # The sequential parser (mavlink_connection would pick the mmap indexer, which fails on some damage).
@@ -408,6 +412,7 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
     gap_ns = int(TLOG_STAMP_GAP_S * 1e9)
     step = 0  # the last step between two kept stamps, ns
     recent: list[float] = []  # the logger stamps (s) of the last messages read, for finding a stamp after bad bytes
+    present: set[str] = set()  # the message types found (all of them, whatever ``types`` asks for)
 
     def scan_timestamp(tbuf: bytes) -> float:
         # pymavlink's own search, after bytes that framed nothing, slides byte by byte to the first 8 bytes that read
@@ -428,7 +433,7 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
 
     def messages() -> Iterator[TlogMessage]:
         while True:
-            msg = conn.recv_match(type=types)
+            msg = conn.recv_match()  # every type: damage is counted, and the types present known, whatever is asked
             if msg is None:
                 return
             kind = msg.get_type()
@@ -440,6 +445,9 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
                 continue
             recent.append(msg._timestamp)
             del recent[: -(TLOG_STAMP_VOTES + 1)]
+            present.add(kind)
+            if types is not None and kind not in types:
+                continue
             yield TlogMessage(int(round(msg._timestamp * 1e9)), msg)
 
     def follows(t: int, nxt: list[TlogMessage]) -> bool:
@@ -459,7 +467,7 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
                 else:
                     window.append(nxt)
             if not window:
-                return
+                break
             m, after = window[0], window[1:]
             n += 1
             t = m.t_ns
@@ -483,6 +491,11 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
             window.pop(0)
     finally:
         conn.close()
+    if not present:
+        raise ReaderError(f"{p}: no MAVLink messages found in {size} bytes (not a MAVLink telemetry log?)")
+    missing = [k for k in dict.fromkeys(types or ()) if k not in present]
+    if missing:
+        raise ReaderError(f"{p}: message type(s) {', '.join(missing)} not in tlog; it has: {', '.join(sorted(present))}")
 
 
 class TlogReader:

@@ -79,6 +79,25 @@ def test_info_on_a_telemetry_log_lists_its_messages_and_what_was_skipped(tmp_pat
     assert one_error(monkeypatch, capsys, "info", tiny) == f"saa: error: {tiny}: too short for a MAVLink tlog (3 bytes)"
 
 
+def test_info_tlog_without_messages_or_with_an_unknown_type_is_one_line(tmp_path, monkeypatch, capsys):
+    from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+    # before: "0 MAVLink messages", exit 0, for each of them
+    empty = tmp_path / "empty.tlog"
+    empty.write_bytes(b"")
+    assert one_error(monkeypatch, capsys, "info", empty) == f"saa: error: {empty}: empty file (0 bytes), not a MAVLink tlog"
+    bag = tmp_path / "renamed.tlog"
+    bag.write_bytes(b"#ROSBAG V2.0\n" + bytes(range(256)) * 40)
+    assert f"{bag}: no MAVLink messages found in 10253 bytes" in one_error(monkeypatch, capsys, "info", bag)
+    m = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    log = tmp_path / "flight.tlog"
+    log.write_bytes(b"".join(int((1.7e9 + 0.1 * k) * 1e6).to_bytes(8, "big")
+                             + mav2.MAVLink_heartbeat_message(2, 3, 81, 4, 3, 3).pack(m) for k in range(10)))
+    assert one_error(monkeypatch, capsys, "info", log, "--topic", "NOPE") == (
+        f"saa: error: {log}: message type(s) NOPE not in tlog; it has: HEARTBEAT"
+    )
+
+
 def test_info_bag_folder_with_broken_metadata_is_one_line(tmp_path, monkeypatch, capsys):
     bag = tmp_path / "b"
     bag.mkdir()

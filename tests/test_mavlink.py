@@ -135,6 +135,30 @@ def test_reader_rejects_a_non_tlog(tmp_path):
         TlogReader(tmp_path / "none.tlog")
 
 
+def test_tlog_without_mavlink_messages_or_asked_types_is_an_error(tmp_path):
+    from hw.errors import ReaderError
+    from hw.recording import SkipCounter
+
+    # before: each of these read as 0 messages without a word
+    empty = tmp_path / "empty.tlog"
+    empty.write_bytes(b"")
+    with pytest.raises(ReaderError, match=r"empty file \(0 bytes\), not a MAVLink tlog"):
+        list(read_tlog(empty))
+    noise = tmp_path / "noise.tlog"
+    noise.write_bytes(np.random.default_rng(3).integers(0, 256, 50_000, dtype=np.uint8).tobytes())
+    with pytest.raises(ReaderError, match=r"noise\.tlog: no MAVLink messages found in 50000 bytes"):
+        list(read_tlog(noise))
+    # a type the log does not hold (a typo, or a type it never logged): the error lists the types it has
+    log = _write_tlog(tmp_path / "x.tlog", [1.7e9 + 0.1 * k for k in range(10)])
+    with pytest.raises(ReaderError, match=r"x\.tlog: message type\(s\) NOPE not in tlog; it has: HEARTBEAT$"):
+        list(read_tlog(log, types=["HEARTBEAT", "NOPE"]))
+    # damage is counted whatever types are asked for (it was hidden when a type was named)
+    log = _write_tlog(tmp_path / "x.tlog", [1.7e9 + 0.1 * k for k in range(10)], junk_after=4)
+    sk = SkipCounter()
+    assert len(list(read_tlog(log, types=["HEARTBEAT"], skipped=sk))) == 10
+    assert sk[("tlog", "bad checksum or framing")] >= 1
+
+
 def _write_tlog(path, stamps_s, junk_after=None):
     """A tlog of heartbeats (system 1, component 1) at the given logger stamps (unix s); ``junk_after``: index of
     a message followed by bytes that frame nothing."""
