@@ -70,7 +70,8 @@ def cloud_to_structured(
     """View a PointCloud2 payload as a flat numpy structured array (one element per point, row padding removed).
 
     fields: sequence of objects with ``name``, ``offset``, ``datatype``, ``count`` (sensor_msgs/PointField).
-    Raises :class:`DecodeError` on an unknown datatype, fields beyond ``point_step`` or a short payload.
+    Raises :class:`DecodeError` on an unknown datatype, fields that overlap or run past ``point_step``, or a short
+    payload.
     """
     names, formats, offsets = [], [], []
     order = ">" if is_bigendian else "<"
@@ -89,6 +90,11 @@ def cloud_to_structured(
         offsets.append(int(f.offset))
     if point_step <= 0:
         raise DecodeError(f"point_step {point_step} must be positive")
+    # each field is its own bytes: overlapping ones mean a wrong datatype or offset, and would decode as garbage
+    spans = sorted((off, off + fmt.itemsize, name) for name, fmt, off in zip(names, formats, offsets, strict=True))
+    for (a0, a1, an), (b0, _, bn) in zip(spans, spans[1:], strict=False):
+        if b0 < a1:
+            raise DecodeError(f"field '{an}' (offset {a0}, {a1 - a0} bytes) overlaps field '{bn}' (offset {b0})")
     buf = np.frombuffer(memoryview(data), dtype=np.uint8) if not isinstance(data, np.ndarray) else data.view(np.uint8)
     n_rows, n_cols = int(height), int(width)
     need_row = n_cols * point_step

@@ -483,6 +483,26 @@ def test_cloud_layout_row_padding_big_endian_and_short_payload():
         cloud_to_structured(fields, data, width=2, height=2, point_step=20, row_step=56, is_bigendian=True)
 
 
+def test_cloud_whose_fields_overlap_is_skipped_not_decoded(tmp_path):
+    arr = vlp16_points(50, np.linspace(0.0, 0.09, 50))
+    # x declared FLOAT64 (8 bytes from offset 0) over y at offset 4: the same bytes, one datatype code changed
+    names = list(arr.dtype.names)
+    wrong = np.dtype({"names": names, "formats": ["<f8"] + [arr.dtype[n] for n in names[1:]],
+                      "offsets": [arr.dtype.fields[n][1] for n in names], "itemsize": arr.dtype.itemsize})
+    b = Ros1Bag(tmp_path / "x.bag")
+    b.cloud("/velodyne_points", T0, arr)
+    b.cloud("/velodyne_points", T0 + 100_000_000, np.frombuffer(arr.tobytes(), dtype=wrong))
+    b.cloud("/velodyne_points", T0 + 200_000_000, arr)
+    b.close()
+    with open_recording(tmp_path / "x.bag") as rec:
+        got = list(rec)
+        # before: "nothing skipped", with x of the middle cloud read as float64 garbage (5e-315 .. 3e13 m)
+        assert [s.t_ns for s in got] == [T0, T0 + 200_000_000]
+        assert all(np.abs(s.points_xyz).max() <= 20.0 for s in got)
+        assert rec.skipped == {("/velodyne_points", "bad messages (DecodeError)"): 1}
+        assert rec.last_error == "/velodyne_points message #1: field 'x' (offset 0, 8 bytes) overlaps field 'y' (offset 4)"
+
+
 def test_damaged_messages_are_skipped_and_counted(tmp_path):
     from rosbags.rosbag2 import Writer
     from rosbags.typesys import Stores, get_typestore
