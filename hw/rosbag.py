@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import heapq
 import json
+import re
 import shutil
 import sqlite3
 import struct
@@ -386,6 +387,39 @@ class RosbagRecording(Recording):
                 else f"{self.path}: empty file (0 bytes), not a {kind}"
             )
 
+    def _check_metadata(self, storage: Path) -> None:
+        """A ROS 2 bag folder's metadata.yaml must be a mapping holding ``rosbag2_bagfile_information`` (rosbags
+        reports anything else in Python's words: "'NoneType' object is not subscriptable" for an empty file)."""
+        meta = storage / "metadata.yaml"
+        if not meta.is_file():
+            return
+        import yaml
+
+        try:
+            doc = yaml.safe_load(meta.read_bytes())
+        except yaml.YAMLError:
+            return  # rosbags' own YAML error names the file and the line
+
+        def kind(v) -> str:
+            return {list: "a list", str: "a string", int: "a number", float: "a number", bool: "a boolean"}.get(
+                type(v), type(v).__name__)
+
+        info = doc.get("rosbag2_bagfile_information") if isinstance(doc, dict) else None
+        if doc is None:
+            what = "empty (no YAML document)"
+        elif not isinstance(doc, dict):
+            what = f"the top level is {kind(doc)}, not a mapping"
+        elif "rosbag2_bagfile_information" not in doc:
+            what = f"no rosbag2_bagfile_information (top-level keys: {', '.join(map(str, doc)) or 'none'})"
+        elif info is None:
+            what = "rosbag2_bagfile_information is empty"
+        elif not isinstance(info, dict):
+            what = f"rosbag2_bagfile_information is {kind(info)}, not a mapping"
+        else:
+            return
+        self.close()
+        raise ReaderError(f"{self.path}: cannot open bag: metadata.yaml: {what}")
+
     @staticmethod
     def _has_sidecar(db: Path) -> bool:
         return any(db.with_name(db.name + s).exists() for s in ("-wal", "-journal"))
@@ -398,12 +432,18 @@ class RosbagRecording(Recording):
         register_custom_types(default)
         storage = self._storage_path()
         self._check_magic(storage)
+        self._check_metadata(storage)
         try:
             self._reader = AnyReader([storage], default_typestore=default)
             self._reader.open()
         except (AnyReaderError, OSError, KeyError, ValueError) as err:
             self.close()
             reason = " ".join(str(err).split())  # rosbags' YAML errors span lines: the CLI prints one
+            # rosbags' own words for a key missing from metadata.yaml, or one of the wrong type, do not name the file
+            if missing := re.fullmatch(r"A metadata key is missing KeyError\((.*)\)\.?", reason):
+                reason = f"metadata.yaml: missing key {missing.group(1)}"
+            elif reason.startswith("Invalid bag metadata"):
+                reason = f"metadata.yaml: {reason}"
             if storage.is_file() and storage.suffix.lower() == ".bag" and "index" in reason.lower():
                 reason += " (truncated or unclosed ROS 1 bag? 'rosbag reindex' rebuilds the index)"
             raise ReaderError(f"{self.path}: cannot open bag: {reason}") from err

@@ -108,6 +108,27 @@ def test_info_bag_folder_with_broken_metadata_is_one_line(tmp_path, monkeypatch,
     assert line.startswith(f"saa: error: {bag}: cannot open bag: ") and "metadata.yaml" in line
 
 
+@pytest.mark.parametrize(("content", "what"), [
+    ("", "empty (no YAML document)"),
+    ("- a\n- b\n", "the top level is a list, not a mapping"),
+    ("version: 9\n", "no rosbag2_bagfile_information (top-level keys: version)"),
+    ("rosbag2_bagfile_information: 3\n", "rosbag2_bagfile_information is a number, not a mapping"),
+    ("rosbag2_bagfile_information: {version: 9}\n", "missing key 'relative_file_paths'"),
+])
+def test_info_bag_folder_with_metadata_of_the_wrong_shape_names_it(tmp_path, monkeypatch, capsys, content, what):
+    import numpy as np
+
+    from hw import ImuSample
+    from hw.bag_writer import BagWriter
+
+    bag = tmp_path / "b"
+    with BagWriter(bag) as w:
+        w.write("/imu", ImuSample(1_700_000_000_000_000_000, np.zeros(3), np.zeros(3)))
+    (bag / "metadata.yaml").write_text(content)
+    # before: "Invalid bag metadata: 'NoneType' object is not subscriptable." (or "list indices must be integers")
+    assert one_error(monkeypatch, capsys, "info", bag) == f"saa: error: {bag}: cannot open bag: metadata.yaml: {what}"
+
+
 def test_info_truncated_ros1_bag_says_what_happened(shared_data, tmp_path, monkeypatch, capsys):
     src = (shared_data / "ros_bags" / "husky_imu_gps.bag").read_bytes()
     half = tmp_path / "half.bag"
