@@ -22,6 +22,7 @@ def info(
     from rich.table import Table
 
     from hw import open_recording, record_kind
+    from hw.rosbag import RosbagRecording
 
     console = Console()
     if recording.suffix.lower() == ".tlog":
@@ -33,7 +34,13 @@ def info(
             table.add_column(col)
         for s in rec.streams():
             table.add_row(s.name, s.kind, s.msgtype, "" if s.count is None else str(s.count))
+        bag = isinstance(rec, RosbagRecording)
+        if bag and not topic:  # a topic that is not read is listed too, with the reason, rather than left out
+            for s, why in rec.unread_topics():
+                table.add_row(s.name, s.kind or "-", s.msgtype, f"{s.count} (not read: {why})")
         console.print(table)
+        for note in rec.notes if bag else ():
+            console.print(f"note: {note}")
         if not count:
             return
         kinds: Counter[str] = Counter()

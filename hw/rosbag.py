@@ -19,7 +19,9 @@ std_msgs/String                     json     only when its topic is asked for: :
 Bags that were never closed (a writer killed by SIGKILL, see :mod:`hw.bag_writer`) are read too: an mcap without
 its summary and footer is salvaged up to its last complete record into a temporary copy, and an sqlite3 database
 with a left-over ``-wal``/``-journal`` file is recovered by SQLite itself in a temporary copy (the original may be
-read-only). A folder without ``metadata.yaml`` is read from the storage file inside it.
+read-only). A folder without ``metadata.yaml`` is read from the storage file inside it. Where a folder's
+``metadata.yaml`` disagrees with its storage files (counts, types, topics), the counts of what is read come from the
+storage and ``RosbagRecording.notes`` says what disagrees; topics that are not read are listed by ``unread_topics``.
 
 Damage confined to one message (undecodable payload, NaN points, a stamp that goes backwards, an empty scan) is
 skipped and counted in ``skipped``, and so is an mcap chunk whose CRC fails, a ROS 1 chunk that does not
@@ -323,6 +325,8 @@ class RosbagRecording(Recording):
         self.time_sources: dict[str, str] = {}
         # the last skipped message's error, "topic message #i: reason", to show next to the skip summary
         self.last_error: str | None = None
+        # where a ROS 2 bag's metadata.yaml disagrees with its storage files (what is read follows the storage)
+        self.notes: list[str] = []
         self._open(topics, kinds)
 
     # -- opening ---------------------------------------------------------------------------------------------
@@ -420,6 +424,48 @@ class RosbagRecording(Recording):
         self.close()
         raise ReaderError(f"{self.path}: cannot open bag: metadata.yaml: {what}")
 
+    def _message_counts(self, by_topic: dict[str, list]) -> dict[str, int]:
+        """Messages per topic that a read will give. rosbags takes a ROS 2 bag folder's topics, types and counts from
+        metadata.yaml and reads, of each storage file, only the messages of a connection that matches one listed
+        there (topic, type, serialization and type hash); the storage files know their own counts. Where the two
+        disagree (an edited or damaged metadata.yaml) the storage's count of what will be read is used (so a topic
+        the metadata undercounts is read to its end) and ``notes`` says what disagrees."""
+        from rosbags.rosbag2 import Reader as Reader2
+        from rosbags.rosbag2.reader import DirectoryReader
+
+        counts = {t: sum(c.msgcount for c in cs) for t, cs in by_topic.items()}
+        for reader in self._reader.readers:
+            if not (isinstance(reader, Reader2) and isinstance(reader.storage, DirectoryReader)):
+                continue  # a ROS 1 bag's index, or one storage file read alone: its counts are its own
+            listed = reader.storage.connections
+            readable = dict.fromkeys(counts, 0)
+            unlisted: dict[str, list] = {}
+            for st in reader.storage.storages:
+                for x in st.connections:
+                    if any(y.topic == x.topic and y.msgtype == x.msgtype and y.ext == x.ext
+                           and (not x.digest or not y.digest or y.digest == x.digest) for y in listed):
+                        readable[x.topic] += x.msgcount
+                    else:
+                        unlisted.setdefault(x.topic, []).append(x)
+            for t, n in readable.items():
+                extra = unlisted.pop(t, [])
+                if n != counts[t] or extra:
+                    mtype = by_topic[t][0].msgtype
+                    note = f"{t}: metadata.yaml says {counts[t]} messages"
+                    if extra:
+                        note += f" of {mtype}, the storage holds {n} of that type"
+                        note += "".join(f", and {x.msgcount} of {x.msgtype}" + (
+                            " with another type hash" if x.msgtype == mtype else "") + " (not read)" for x in extra)
+                    else:
+                        note += f", the storage holds {n}"
+                    self.notes.append(note)
+                counts[t] = n
+            for t, xs in sorted(unlisted.items()):
+                for x in xs:
+                    self.notes.append(f"{t}: {x.msgcount} messages of {x.msgtype} in the storage that metadata.yaml "
+                                      "does not list (not read)")
+        return counts
+
     @staticmethod
     def _has_sidecar(db: Path) -> bool:
         return any(db.with_name(db.name + s).exists() for s in ("-wal", "-journal"))
@@ -451,6 +497,7 @@ class RosbagRecording(Recording):
         for c in self._reader.connections:
             by_topic.setdefault(c.topic, []).append(c)
         self._all_topics = {t: cs[0].msgtype for t, cs in sorted(by_topic.items())}
+        self._counts = self._message_counts(by_topic)
         listing = ", ".join(f"{t}: {m}" for t, m in self._all_topics.items()) or "no topics"
         if topics:
             missing = [t for t in topics if t not in by_topic]
@@ -485,10 +532,23 @@ class RosbagRecording(Recording):
                 name=t,
                 kind=MSGTYPE_KIND[self._all_topics[t]],
                 msgtype=self._all_topics[t],
-                count=sum(c.msgcount for c in self._connections[t]),
+                count=self._counts[t],
             )
             for t in self._selected
         ]
+
+    def unread_topics(self) -> list[tuple[StreamInfo, str]]:
+        """The bag's topics that are not read, each with the reason: no reader for its type, read only when its
+        topic is asked for (std_msgs/String), or not selected (``topics``/``kinds``)."""
+        out = []
+        for t, m in self._all_topics.items():
+            if t in self._selected:
+                continue
+            kind = MSGTYPE_KIND.get(m)
+            why = "no reader for this type" if kind is None else (
+                "read only when its topic is asked for" if kind not in AUTO_KINDS else "not selected")
+            out.append((StreamInfo(name=t, kind=kind or "", msgtype=m, count=self._counts[t]), why))
+        return out
 
     def close(self) -> None:
         if self._reader is not None:
@@ -506,7 +566,7 @@ class RosbagRecording(Recording):
             raise ReaderError(f"{self.path}: recording is closed")
         if not self._selected:
             return iter(())
-        counts = {t: sum(c.msgcount for c in self._connections[t]) for t in self._selected}
+        counts = {t: self._counts[t] for t in self._selected}
         demux = _Demux(self._raw_messages(), counts)
         streams = {t: self._decode_stream(t, demux.stream(t)) for t in self._selected if counts[t] > 0}
         sensor = {t: it for t, it in streams.items() if MSGTYPE_KIND[self._all_topics[t]] != "json"}

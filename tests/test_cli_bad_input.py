@@ -129,6 +129,36 @@ def test_info_bag_folder_with_metadata_of_the_wrong_shape_names_it(tmp_path, mon
     assert one_error(monkeypatch, capsys, "info", bag) == f"saa: error: {bag}: cannot open bag: metadata.yaml: {what}"
 
 
+def test_info_bag_lists_topics_it_does_not_read_and_what_metadata_gets_wrong(tmp_path, monkeypatch, capsys):
+    import numpy as np
+    import yaml
+
+    from hw import ImuSample
+    from hw.bag_writer import BagWriter
+
+    bag = tmp_path / "b"
+    with BagWriter(bag) as w:
+        for k in range(20):
+            w.write("/imu", ImuSample(1_700_000_000_000_000_000 + k * 5_000_000, np.zeros(3), np.zeros(3)))
+            w.write("/imu2", ImuSample(1_700_000_000_000_000_000 + k * 5_000_000, np.zeros(3), np.zeros(3)))
+        w.write_json("/saa/rig", 1_700_000_000_000_000_000, {"rig": "test"})
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())
+    by = {t["topic_metadata"]["name"]: t for t in meta["rosbag2_bagfile_information"]["topics_with_message_count"]}
+    by["/imu"]["topic_metadata"]["type"] = "sensor_msgs/msg/Foo"
+    by["/imu2"]["message_count"] = 5000
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    monkeypatch.setenv("COLUMNS", "200")
+    code, text, err = run_saa(monkeypatch, capsys, "info", bag)
+    assert code == 0, err
+    rows = {ln.split("│")[1].strip(): [c.strip() for c in ln.split("│")[2:5]] for ln in text.splitlines() if "│" in ln}
+    # before: /imu and /saa/rig were left out of the table, and /imu2 showed metadata's 5000 where 20 were read
+    assert rows["/imu"] == ["-", "sensor_msgs/msg/Foo", "0 (not read: no reader for this type)"]
+    assert rows["/saa/rig"] == ["json", "std_msgs/msg/String", "1 (not read: read only when its topic is asked for)"]
+    assert rows["/imu2"] == ["imu", "sensor_msgs/msg/Imu", "20"]
+    assert "note: /imu2: metadata.yaml says 5000 messages, the storage holds 20" in text
+    assert "note: /imu: metadata.yaml says 20 messages of sensor_msgs/msg/Foo" in text and "imu: 20 over" in text
+
+
 def test_info_truncated_ros1_bag_says_what_happened(shared_data, tmp_path, monkeypatch, capsys):
     src = (shared_data / "ros_bags" / "husky_imu_gps.bag").read_bytes()
     half = tmp_path / "half.bag"

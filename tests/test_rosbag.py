@@ -503,6 +503,45 @@ def test_cloud_whose_fields_overlap_is_skipped_not_decoded(tmp_path):
         assert rec.last_error == "/velodyne_points message #1: field 'x' (offset 0, 8 bytes) overlaps field 'y' (offset 4)"
 
 
+def _bag_with_edited_metadata(path, edit):
+    """A ROS 2 bag (20 IMU samples on /imu, one JSON string on /saa/rig) whose metadata.yaml topic list is edited."""
+    import yaml
+
+    from hw.bag_writer import BagWriter
+
+    with BagWriter(path) as w:
+        for k in range(20):
+            w.write("/imu", ImuSample(T0 + k * 5_000_000, np.array([0.0, 0.0, 9.81]), np.zeros(3)))
+        w.write_json("/saa/rig", T0, {"rig": "test"})
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())
+    topics = meta["rosbag2_bagfile_information"]["topics_with_message_count"]
+    edit({t["topic_metadata"]["name"]: t for t in topics}, topics)
+    (path / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    return path
+
+
+@pytest.mark.parametrize(("edit", "n_read", "note"), [
+    (lambda by, _: by["/imu"].update(message_count=5000), 20, "/imu: metadata.yaml says 5000 messages, the storage holds 20"),
+    (lambda by, _: by["/imu"].update(message_count=0), 20, "/imu: metadata.yaml says 0 messages, the storage holds 20"),
+    (lambda by, ts: ts.remove(by["/saa/rig"]), 20,
+     "/saa/rig: 1 messages of std_msgs/msg/String in the storage that metadata.yaml does not list (not read)"),
+    (lambda by, _: by["/imu"]["topic_metadata"].update(type="sensor_msgs/msg/Foo"), 0,
+     "/imu: metadata.yaml says 20 messages of sensor_msgs/msg/Foo, the storage holds 0 of that type, "
+     "and 20 of sensor_msgs/msg/Imu (not read)"),
+])
+def test_metadata_that_disagrees_with_the_storage_is_noted_and_what_is_read_counted(tmp_path, edit, n_read, note):
+    bag = _bag_with_edited_metadata(tmp_path / "b", edit)
+    with open_recording(bag) as rec:
+        got = list(rec)
+        # before: the table showed metadata's count (5000 where 200 were read), a count of 0 was not read at all,
+        # and nothing said that metadata.yaml and the storage disagree
+        assert len(got) == n_read and rec.notes == [note]
+        assert [s.count for s in rec.streams()] == ([20] if n_read else [])
+        unread = {s.name: (s.msgtype, why) for s, why in rec.unread_topics()}
+    if n_read == 0:  # a type without a reader is listed as such (it was left out of the streams without a word)
+        assert unread["/imu"] == ("sensor_msgs/msg/Foo", "no reader for this type")
+
+
 def test_damaged_messages_are_skipped_and_counted(tmp_path):
     from rosbags.rosbag2 import Writer
     from rosbags.typesys import Stores, get_typestore
