@@ -32,7 +32,9 @@ import json
 import math
 import os
 import sqlite3
+import struct
 import threading
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +46,26 @@ from hw.records import CameraFrame, GnssFix, ImuSample, LidarScan, PoseStamped
 __all__ = ["BagWriter", "BagWriterError", "quat_wxyz_from_rotation"]
 
 VELODYNE_PACKET_BYTES = 1206
+
+
+_MCAP_CHUNK_CRC_AT = 1 + 8 + 3 * 8  # opcode, record length, message start/end times, uncompressed size
+
+
+def _fill_chunk_crcs(storage) -> None:
+    """Make rosbags' mcap writer fill in each chunk's CRC-32 of its records (it writes 0, "not computed"), so that
+    a reader can tell a damaged chunk (``hw.rosbag`` skips and counts it) instead of decoding it as good."""
+    close_chunk = storage.close_chunk
+
+    def with_crc() -> None:
+        crc = zlib.crc32(storage.chunk.bio.getvalue())
+        start = storage.bio.tell()
+        close_chunk()
+        end = storage.bio.tell()
+        storage.bio.seek(start + _MCAP_CHUNK_CRC_AT)
+        storage.bio.write(struct.pack("<I", crc))
+        storage.bio.seek(end)
+
+    storage.close_chunk = with_crc
 
 
 class BagWriterError(SaaError):
@@ -134,6 +156,7 @@ class BagWriter:
         if self.storage == "mcap":
             # put the mcap header on disk now: a writer killed before its first flush leaves a readable empty bag
             self._writer.storage.bio.flush()
+            _fill_chunk_crcs(self._writer.storage)
         if self.storage == "sqlite3":
             st = self._writer.storage
             # rosbags' connection refuses use from another thread; reopen it so the timer thread may commit.

@@ -306,3 +306,24 @@ def test_a_damaged_checksummed_mcap_chunk_is_skipped_and_counted(tmp_path):
         gyro_z = [r.gyro_radps[2] for r in rec]
         assert rec.skipped == {(path.name, "mcap chunks with a bad checksum"): 1, (path.name, "messages in them"): 10}
     assert gyro_z == [float(k) for k in (*range(10), *range(20, 30))]
+
+
+def test_mcap_chunks_carry_their_crc_so_a_damaged_one_is_skipped_and_counted(tmp_path):
+    """rosbags' mcap writer leaves each chunk's CRC at 0 ("not computed"); ours fills it in, so a flipped byte in
+    a recording costs its chunk, counted, instead of being decoded as good data."""
+    path = tmp_path / "bag"
+    with BagWriter(path) as w:
+        for i in range(8000):
+            w.write("/imu", ImuSample(1_700_000_000_000_000_000 + i * 5_000_000, np.array([0.0, 0.0, 9.8]),
+                                      np.zeros(3)))
+    rec = open_recording(path)
+    assert sum(1 for _ in rec) == 8000 and not rec.skipped
+    f = next(path.glob("*.mcap"))
+    b = bytearray(f.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    f.write_bytes(bytes(b))
+    rec = open_recording(path)
+    n = sum(1 for _ in rec)
+    lost = rec.skipped[("bag", "messages in them")]
+    assert rec.skipped[("bag", "mcap chunks with a bad checksum")] == 1
+    assert 0 < lost < 8000 and n == 8000 - lost
