@@ -52,6 +52,10 @@ def info(
         span = 0.0 if first is None else (last - first) / 1e9
         console.print(", ".join(f"{k}: {n}" for k, n in sorted(kinds.items())) or "no records", f"over {span:.3f} s")
         console.print(f"skipped: {rec.skipped.summary()}")
+        # what the damage was, where the reader kept it (a bag's last skipped message, VectorNav's first problems)
+        example = getattr(rec, "last_error", None) or next(iter(getattr(rec, "errors", None) or ()), None)
+        if rec.skipped and example:
+            console.print(f"  e.g. {example}")
 
 
 def _tlog_info(console, path: Path, types: list[str] | None) -> None:

@@ -103,7 +103,15 @@ def register_custom_types(typestore) -> None:
 
 
 def _stamp_ns(header) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+    ns = int(header.stamp.nanosec)
+    if not 0 <= ns < 1_000_000_000:  # a damaged field would shift the stamp by seconds, silently
+        raise DecodeError(f"header stamp nanoseconds {ns} not in [0, 1e9)")
+    return int(header.stamp.sec) * 1_000_000_000 + ns
+
+
+# Beyond any IMU a drone carries (MEMS and tactical units top out at 16-50 g and 2000-4000 deg/s): not a measurement.
+MAX_IMU_ACCEL_MPS2 = 100.0 * 9.80665
+MAX_IMU_GYRO_RADPS = 100.0
 
 
 def _quat_xyzw_to_wxyz(q) -> np.ndarray | None:
@@ -670,6 +678,9 @@ class RosbagRecording(Recording):
             if q is None:
                 self.skipped.skip(topic, "orientations not unit (dropped, sample kept)")
         a, w = msg.linear_acceleration, msg.angular_velocity
+        if max(abs(a.x), abs(a.y), abs(a.z)) > MAX_IMU_ACCEL_MPS2 or max(abs(w.x), abs(w.y), abs(w.z)) > MAX_IMU_GYRO_RADPS:
+            raise DecodeError(f"acceleration ({a.x:.6g}, {a.y:.6g}, {a.z:.6g}) m/s^2 or angular rate ({w.x:.6g}, "
+                              f"{w.y:.6g}, {w.z:.6g}) rad/s beyond any IMU's range")
         return ImuSample(
             t_ns=_stamp_ns(msg.header),
             accel_mps2=np.array([a.x, a.y, a.z]),

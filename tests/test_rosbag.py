@@ -426,7 +426,7 @@ def test_unclosed_and_truncated_mcap_is_salvaged_up_to_last_complete_chunk(tmp_p
     snapshot = tmp_path / "unclosed.mcap"
     with BagWriter(path, storage="mcap", durable_every_s=3600.0) as w:
         for i in range(300):
-            w.write("/imu", ImuSample(T0 + i * 5_000_000, np.zeros(3), np.full(3, float(i))))
+            w.write("/imu", ImuSample(T0 + i * 5_000_000, np.zeros(3), np.full(3, i / 10.0)))  # gyro: the index
             if i in (99, 199):
                 w.flush()  # closes a chunk and flushes the file
             if i == 199:
@@ -440,7 +440,7 @@ def test_unclosed_and_truncated_mcap_is_salvaged_up_to_last_complete_chunk(tmp_p
     with open_recording(snapshot) as rec:
         got = list(rec)
         assert rec.skipped[("unclosed.mcap", "bytes of an incomplete last record (unclosed mcap)")] == 500
-    assert [int(r.gyro_radps[0]) for r in got] == list(range(200))
+    assert [round(r.gyro_radps[0] * 10) for r in got] == list(range(200))
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"garbage" * 10)
     with pytest.raises(ReaderError, match="bad.mcap: not an mcap file"):
@@ -647,3 +647,32 @@ def test_velodyne_scan_follows_the_clock_of_its_packet_stamps(shared_data, tmp_p
             (scan,) = list(rec)
         starts.append(scan.t_ns - shift)
     assert starts[0] == starts[1]
+
+
+def test_imu_with_a_stamp_field_out_of_range_or_values_beyond_any_imu_is_counted(tmp_path):
+    """A nanosecond field of 2e9 would shift the stamp by 2 s, an acceleration of 1e9 m/s^2 would go into the
+    preintegration: both are damage to that message, counted, the rest read."""
+    path = tmp_path / "r.bag"
+    b = Ros1Bag(path)
+    for k in range(10):
+        b.imu("/imu", T0 + k * 10_000_000)
+    V = b.T["geometry_msgs/msg/Vector3"]
+    good = b.T["sensor_msgs/msg/Imu"](
+        header=b.header(T0 + 100_000_000, "imu_link"), orientation=b.T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+        orientation_covariance=np.r_[-1.0, np.zeros(8)], angular_velocity=V(x=0.1, y=0.2, z=0.3),
+        angular_velocity_covariance=np.zeros(9), linear_acceleration=V(x=0.0, y=0.0, z=9.81),
+        linear_acceleration_covariance=np.zeros(9))
+    sec = (T0 + 100_000_000) // 1_000_000_000
+    bad_ns = b.T["std_msgs/msg/Header"](seq=0, stamp=b.T["builtin_interfaces/msg/Time"](sec=sec, nanosec=2 * 10**9),
+                                        frame_id="imu_link")
+    b.put("/imu", "sensor_msgs/msg/Imu", type(good)(**{**good.__dict__, "header": bad_ns}), T0 + 100_000_000)
+    b.put("/imu", "sensor_msgs/msg/Imu", type(good)(**{**good.__dict__, "header": b.header(T0 + 110_000_000),
+                                                       "linear_acceleration": V(x=1e9, y=0.0, z=9.81)}),
+          T0 + 110_000_000)
+    b.imu("/imu", T0 + 120_000_000)
+    b.close()
+    with open_recording(path) as rec:
+        got = [r.t_ns for r in rec]
+        assert rec.skipped == {("/imu", "bad messages (DecodeError)"): 2}
+        assert "beyond any IMU's range" in rec.last_error
+    assert got == [T0 + k * 10_000_000 for k in range(10)] + [T0 + 120_000_000]
