@@ -90,6 +90,11 @@ def track_eval(
     data = []
     for i, path in enumerate(tracks):
         tr = te.load_track(path, cfg)
+        if tr.skipped:
+            console.print(f"skipped: {tr.skipped.summary()}")
+        if tr.glitches:
+            console.print(f"{path.name}: {tr.glitches} motion-capture glitch sample(s) dropped (faster than "
+                          f"{cfg.max_speed_mps:g} m/s against their neighbours)")
         if detections:
             dropped = te.attach_detections(tr, te.read_detections_csv(detections[i]))
             if dropped:

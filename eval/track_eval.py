@@ -39,6 +39,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from hw.errors import ReaderError, SaaError
+from hw.recording import SkipCounter
 from saa_perception.detection_model import DetectionModel, DetectionModelConfig
 from saa_perception.tracking import TrackerConfig, build_tracker
 from saa_perception.types import Detection
@@ -64,6 +65,11 @@ __all__ = [
 ]
 
 REQUIRED_COLUMNS = ("secs", "nsecs", "x", "y", "z")
+# The TIERS tracks' stamps only ever step forwards, by at most 1.52 s (tello_track_3); a stamp off both neighbours by
+# more than STAMP_JUMP_S is corrupt, and a hole longer than MAX_HOLE_S (a 10 Hz grid of 600 scans without truth) is
+# not one flight
+STAMP_JUMP_S = 1.0
+MAX_HOLE_S = 60.0
 HORIZON_KEYS = ("0.5", "1", "2", "3")
 
 
@@ -106,11 +112,43 @@ def _open_text(path: Path, what: str):
     return io.StringIO(text, newline="")
 
 
-def read_track_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(t_ns (N,) int64 sorted, positions (N, 3) m) from a motion-capture CSV with columns secs,nsecs,x,y,z."""
+def _track_number(text: str, conv, path: Path, line_no: int, col: str):
+    """One field of a track row as ``conv`` (int or float); a bad field names the file, line and column."""
+    try:
+        return conv(text)
+    except ValueError:
+        what = "empty" if not text.strip() else f"{text!r} is not {'an integer' if conv is int else 'a number'}"
+        raise TrackFileError(f"track file {path}, line {line_no}, column {col}: {what}") from None
+
+
+def _isolated_stamps(t_ns: np.ndarray, jump_ns: int) -> np.ndarray:
+    """Samples (in file order) whose stamp is more than ``jump_ns`` from both neighbours while the neighbours agree
+    with each other: one corrupt stamp, since the samples around it show the clock did not jump. A first or last
+    sample counts when its one step goes backwards by more (forwards it could be a real gap)."""
+    bad = np.zeros(t_ns.size, dtype=bool)
+    if t_ns.size < 3:
+        return bad
+    d = np.diff(t_ns)
+    big = np.abs(d) > jump_ns
+    bad[1:-1] = big[:-1] & big[1:] & (np.abs(t_ns[2:] - t_ns[:-2]) <= jump_ns)
+    bad[0] = d[0] < -jump_ns and not big[1]
+    bad[-1] = d[-1] < -jump_ns and not big[-2]
+    return bad
+
+
+def read_track_csv(path: Path, skipped: SkipCounter | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(t_ns (N,) int64 sorted, positions (N, 3) m) from a motion-capture CSV with columns secs,nsecs,x,y,z.
+
+    A field that is not a number, a NaN/inf position or an ``nsecs`` outside 0..999999999 is an error naming the
+    line and column. Damaged stamps are counted in ``skipped`` (stream: the file name) and left out: a stamp more
+    than ``STAMP_JUMP_S`` off both its neighbours in file order (which agree with each other), and a lone first or
+    last sample beyond a hole longer than ``MAX_HOLE_S``. Any other hole longer than ``MAX_HOLE_S`` is an error (two
+    recordings in one file: split it), never a grid across it.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"track file not found: {path}")
+    skipped = SkipCounter() if skipped is None else skipped
     with _open_text(path, "track file") as fh:
         reader = csv.reader(fh)
         try:
@@ -125,30 +163,54 @@ def read_track_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
                 f"track file {path}: missing column(s) {', '.join(missing)} (expected {','.join(REQUIRED_COLUMNS)})"
             )
         idx = [header.index(c) for c in REQUIRED_COLUMNS]
-        rows = []
+        stamps, rows, lines = [], [], []
         for line_no, row in enumerate(reader, start=2):
             if not row:
                 continue
             try:
-                rows.append([row[i] for i in idx])
+                vals = [row[i] for i in idx]
             except IndexError:
                 raise TrackFileError(
                     f"track file {path}, line {line_no}: {len(row)} fields, header has {len(header)}"
                 ) from None
+            secs = _track_number(vals[0], int, path, line_no, "secs")
+            nsecs = _track_number(vals[1], int, path, line_no, "nsecs")
+            if not 0 <= nsecs < 1_000_000_000:
+                raise TrackFileError(
+                    f"track file {path}, line {line_no}, column nsecs: {nsecs} is outside 0..999999999"
+                )
+            xyz = [_track_number(v, float, path, line_no, c) for v, c in zip(vals[2:], REQUIRED_COLUMNS[2:], strict=True)]
+            if not all(math.isfinite(v) for v in xyz):
+                raise TrackFileError(f"track file {path}, line {line_no}: NaN/inf position")
+            stamps.append(secs * 1_000_000_000 + nsecs)
+            rows.append(xyz)
+            lines.append(line_no)
     if not rows:
         raise TrackFileError(f"track file {path}: no data rows")
-    try:
-        secs = np.array([int(r[0]) for r in rows], dtype=np.int64)
-        nsecs = np.array([int(r[1]) for r in rows], dtype=np.int64)
-        pos = np.array([[float(v) for v in r[2:]] for r in rows])
-    except ValueError as err:
-        raise TrackFileError(f"track file {path}: bad number: {err}") from err
-    bad = ~np.all(np.isfinite(pos), axis=1)
+    t = np.array(stamps, dtype=np.int64)
+    pos = np.array(rows, dtype=np.float64)
+    line = np.array(lines, dtype=np.int64)
+    bad = _isolated_stamps(t, int(STAMP_JUMP_S * 1e9))
     if bad.any():
-        raise TrackFileError(f"track file {path}, line {int(np.argmax(bad)) + 2}: NaN/inf position")
-    t = secs * 1_000_000_000 + nsecs
+        skipped.skip(path.name, f"stamp(s) more than {STAMP_JUMP_S:g} s off both neighbours", int(bad.sum()))
+        t, pos, line = t[~bad], pos[~bad], line[~bad]
     order = np.argsort(t, kind="stable")
-    return t[order], pos[order]
+    t, pos, line = t[order], pos[order], line[order]
+    hole_ns = int(MAX_HOLE_S * 1e9)
+    for end in (0, -1):  # a lone sample beyond a long hole at either end: nothing to interpolate it with
+        if t.size >= 3 and abs(int(t[end]) - int(t[1 if end == 0 else -2])) > hole_ns:
+            skipped.skip(path.name, f"lone end sample(s) beyond a hole of more than {MAX_HOLE_S:g} s")
+            keep = np.ones(t.size, dtype=bool)
+            keep[end] = False
+            t, pos, line = t[keep], pos[keep], line[keep]
+    gaps = np.diff(t)
+    if gaps.size and gaps.max() > hole_ns:
+        k = int(np.argmax(gaps))
+        raise TrackFileError(
+            f"track file {path}: no sample for {gaps[k] * 1e-9:.1f} s between line {line[k]} and line {line[k + 1]} "
+            f"(more than {MAX_HOLE_S:g} s): two recordings in one file? split it at the hole"
+        )
+    return t, pos
 
 
 def read_detections_csv(path: Path) -> dict[int, list[Detection]]:
@@ -205,6 +267,7 @@ class TrackData:
     glitches: int = 0
     detections: list[list[Detection]] = field(default_factory=list)
     ownship_m: np.ndarray | None = None
+    skipped: SkipCounter = field(default_factory=SkipCounter)  # damaged stamps left out by read_track_csv
 
 
 def resample_track(t_ns: np.ndarray, pos: np.ndarray, rate_hz: float, max_gap_s: float, max_speed_mps: float):
@@ -213,12 +276,14 @@ def resample_track(t_ns: np.ndarray, pos: np.ndarray, rate_hz: float, max_gap_s:
     keep = np.ones(t.size, dtype=bool)
     if t.size >= 3:
         # a glitch sample is far from both neighbours at an implausible speed; bunched stamps (dt ~ 0) are not
-        # glitches, so the speed uses at least one nominal sample period
+        # glitches, so the speed uses at least one nominal sample period. An end sample has one neighbour: it is the
+        # glitch when that step is implausible and the neighbour's next one is not
         dt_prev = np.maximum(np.diff(t), 0.01)
         step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
-        v = step / dt_prev
-        bad_mid = (v[:-1] > max_speed_mps) & (v[1:] > max_speed_mps)
-        keep[1:-1] = ~bad_mid
+        fast = step / dt_prev > max_speed_mps
+        keep[1:-1] = ~(fast[:-1] & fast[1:])
+        keep[0] = not (fast[0] and not fast[1])
+        keep[-1] = not (fast[-1] and not fast[-2])
     glitches = int((~keep).sum())
     t, pos = t[keep], pos[keep]
     period = 1.0 / rate_hz
@@ -237,11 +302,14 @@ def resample_track(t_ns: np.ndarray, pos: np.ndarray, rate_hz: float, max_gap_s:
 
 def load_track(path: Path, cfg: EvalConfig) -> TrackData:
     """Read and resample one motion-capture track."""
-    t, pos = read_track_csv(path)
+    skipped = SkipCounter()
+    t, pos = read_track_csv(path, skipped)
     if t.size < 2 or t[-1] - t[0] < 1e9 / cfg.rate_hz:
         raise TrackFileError(f"track file {path}: too short to resample ({t.size} samples)")
     g, p, valid, vel, glitches = resample_track(t, pos, cfg.rate_hz, cfg.max_gap_s, cfg.max_speed_mps)
-    return TrackData(name=Path(path).stem, t_ns=g, truth_m=p, valid=valid, vel_mps=vel, glitches=glitches)
+    return TrackData(
+        name=Path(path).stem, t_ns=g, truth_m=p, valid=valid, vel_mps=vel, glitches=glitches, skipped=skipped
+    )
 
 
 def simulate_detections(track: TrackData, cfg: EvalConfig, model: DetectionModel, rng: np.random.Generator) -> None:
@@ -353,7 +421,12 @@ def _score(tracks: Sequence[TrackData], logs: dict[str, list[RunLog]], cfg: Eval
         common = tr.valid.copy()
         for runs in logs.values():
             common &= np.isfinite(runs[ti].pos[:, 0])
-        per: dict = {"scored_scans": int(common.sum()), "scans": int(tr.t_ns.size), "glitches_dropped": tr.glitches}
+        per: dict = {
+            "scored_scans": int(common.sum()),
+            "scans": int(tr.t_ns.size),
+            "glitches_dropped": tr.glitches,
+            "samples_skipped": {reason: n for (_, reason), n in sorted(tr.skipped.items())},
+        }
         first_det = next((k for k, d in enumerate(tr.detections) if any(x.source != "clutter-sim" for x in d)), None)
         for kind, runs in logs.items():
             r = runs[ti]

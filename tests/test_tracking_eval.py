@@ -158,3 +158,89 @@ def test_real_track_factor_graph_beats_the_baselines(shared_data):
     assert fg < o["hold_last"]["pred"]["1"]["rmse_m"]
     assert o["factor_graph"]["pos_rmse_m"] < 0.75 * 0.2 * math.sqrt(3)
     assert o["thesis_kf"]["nees_mean"] > o["factor_graph"]["nees_mean"]  # the thesis filter is overconfident
+
+
+def _edit_row(path, row, col, value):
+    """Set column ``col`` of data row ``row`` (0 = first after the header) of a track CSV written by _write_track."""
+    lines = path.read_text().splitlines()
+    head = lines[0].split(",")
+    cells = lines[row + 1].split(",")
+    cells[head.index(col)] = value(cells[head.index(col)]) if callable(value) else value
+    lines[row + 1] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_bad_fields_name_the_line_and_column(tmp_path):
+    t = np.arange(0, 1, 0.01)
+    for col, value, msg in (
+        ("x", "", r"line 12, column x: empty$"),  # before: "bad number: could not convert string to float: ''"
+        ("secs", "12a", r"line 12, column secs: '12a' is not an integer$"),
+        ("nsecs", "1999999999", r"line 12, column nsecs: 1999999999 is outside 0..999999999$"),  # before: accepted
+        ("nsecs", "-5", r"line 12, column nsecs: -5 is outside 0..999999999$"),
+    ):
+        p = _edit_row(_write_track(tmp_path / "b.csv", t + 100.0, _figure_eight(t)), 10, col, value)
+        with pytest.raises(te.TrackFileError, match=r"b.csv, " + msg):
+            te.read_track_csv(p)
+
+
+def test_a_stamp_far_off_its_neighbours_is_skipped_and_counted(tmp_path):
+    # before: a row 100000 s ahead sorted last and the 10 Hz grid covered 100000 s (the run never ended); a row
+    # 1000 s behind sorted first (a 1000 s grid) and nothing was reported
+    t = np.arange(0, 5, 0.01)
+    cfg = _small_cfg()
+    clean = te.load_track(_write_track(tmp_path / "c.csv", t + 100.0, _figure_eight(t)), cfg)
+    for jump in (+100000, -1000):
+        p = _write_track(tmp_path / "j.csv", t + 100.0, _figure_eight(t))
+        _edit_row(p, 200, "secs", lambda s, j=jump: str(int(s) + j))
+        tr = te.load_track(p, cfg)
+        assert tr.skipped == {("j.csv", "stamp(s) more than 1 s off both neighbours"): 1}
+        np.testing.assert_array_equal(tr.t_ns, clean.t_ns)
+        assert np.abs(tr.truth_m - clean.truth_m).max() < 1e-3
+    # the first row 1000 s behind, or the last 100000 s ahead: a lone end sample, also skipped and counted
+    for row, jump in ((0, -1000), (t.size - 1, +100000)):
+        p = _write_track(tmp_path / "e.csv", t + 100.0, _figure_eight(t))
+        _edit_row(p, row, "secs", lambda s, j=jump: str(int(s) + j))
+        tr = te.load_track(p, cfg)
+        assert sum(tr.skipped.values()) == 1 and tr.t_ns.size <= clean.t_ns.size
+
+
+def test_a_long_hole_is_reported_not_gridded(tmp_path):
+    # before: a 1 h hole gave a 36000-scan grid, 15 s of tracker runs on scans without truth
+    t = np.r_[np.arange(0, 4, 0.01), 3600 + np.arange(0, 4, 0.01)]
+    p = _write_track(tmp_path / "g.csv", t + 100.0, _figure_eight(t))
+    with pytest.raises(te.TrackFileError, match=r"g.csv: no sample for 3596.0 s between line 401 and line 402 "
+                                                r"\(more than 60 s\)"):
+        te.read_track_csv(p)
+
+
+def test_a_glitch_in_the_last_sample_is_dropped():
+    # before: the glitch filter never looked at the first or last sample
+    t = np.arange(0, 3, 0.01)
+    pos = _figure_eight(t)
+    for k in (0, -1):
+        p = pos.copy()
+        p[k] += [0.0, 1e30, 0.0]
+        g, truth, valid, vel, glitches = te.resample_track((t * NS).astype(np.int64), p, 10.0, 0.25, 20.0)
+        assert glitches == 1 and np.abs(truth).max() < 10.0
+
+
+def test_cli_prints_the_dropped_and_skipped_samples(tmp_path, monkeypatch, capsys):
+    import sys
+
+    from eval.cli import main
+
+    t = np.arange(0, 4, 0.01)
+    p = _write_track(tmp_path / "k.csv", t + 100.0, _figure_eight(t))
+    _edit_row(p, 150, "x", "1e30")  # before: counted in details.json only
+    _edit_row(p, 250, "secs", lambda s: str(int(s) + 100000))
+    monkeypatch.setattr(sys, "argv", ["saa", "track-eval", str(p), "--out", str(tmp_path / "o"), "--fg-q", "1"])
+    with pytest.raises(SystemExit) as exc:
+        main()
+    assert exc.value.code in (0, None)
+    out = capsys.readouterr().out
+    assert "skipped: k.csv: 1 stamp(s) more than 1 s off both neighbours" in out
+    assert "k.csv: 1 motion-capture glitch sample(s) dropped (faster than 20 m/s against their neighbours)" in out
+    per = json.loads((tmp_path / "o" / "details.json").read_text())["per_track"]["k"]
+    assert per["glitches_dropped"] == 1
+    assert per["samples_skipped"] == {"stamp(s) more than 1 s off both neighbours": 1}
