@@ -61,7 +61,6 @@ def bench_camera(
     where there is no drone (false rate) and around a Phantom 4 silhouette drawn into the image (true rate, dark
     and light grey), per range and scan-to-frame offset. Background real, target synthetic. Time per confirmation
     is printed against the baseline of one full-frame BGR-to-Lab conversion measured in the same run."""
-    import json
     import time
 
     import cv2
@@ -71,6 +70,7 @@ def bench_camera(
     from tqdm import tqdm
 
     from eval import camera_rates as cr
+    from eval.jsonio import dumps_json
     from hw.camera_files import read_extrinsic_json, read_image, read_intrinsics
     from hw.errors import ConfigError
 
@@ -143,7 +143,7 @@ def bench_camera(
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         res["image"] = {"folder": str(folder), "trimmed_lines": cut, "scale": scale, "lab_frame_ms": lab_ms}
-        json_out.write_text(json.dumps(res, indent=1))
+        json_out.write_text(dumps_json(res, indent=1))
         con.print(f"wrote {json_out}")
 
 

@@ -109,13 +109,13 @@ def eval_traj(
     ray: str | None = typer.Option(None, "--ray", help="Run the batch on a Ray cluster at this address ('local' for Ray's local mode)."),
 ) -> None:
     """Run the fused localizer and the KISS-ICP-only baseline on recordings and judge both against truth."""
-    import json
     import os
 
     from rich.console import Console
 
     from eval.config import load_config
     from eval.config_files import one_line
+    from eval.jsonio import dumps_json
     from hw.errors import ConfigError
 
     console = Console()
@@ -144,7 +144,7 @@ def eval_traj(
         jobs = [(str(p), str(out / p.stem), cfg_s, opts) for p in paths]
         results = _run_batch(jobs, workers or os.cpu_count() or 1, ray)
         (out).mkdir(parents=True, exist_ok=True)
-        (out / "summary.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
+        (out / "summary.json").write_text(dumps_json(results, default=str) + "\n")
     console.print(summary_table(results))
     errors = [r for r in results if "error" in r]
     for r in errors:

@@ -34,7 +34,6 @@ def saa_eval(
     ),
 ) -> None:
     """Fly N encounters under all three policies and write metrics.json, report.json, encounters.csv and plots."""
-    import json
     import time
 
     import yaml
@@ -45,6 +44,7 @@ def saa_eval(
 
     from eval import encounters as enc
     from eval.config_files import read_yaml_mapping, validation_text
+    from eval.jsonio import dumps_json
     from hw.errors import ConfigError
     from saa_guidance.config import GuidanceConfig
 
@@ -104,8 +104,8 @@ def saa_eval(
     metrics, report = enc.aggregate(rows)
     report["wall_time_s"] = wall
     report["workers"] = n_workers if ray is None else f"ray:{ray}"
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=True))
-    (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True))
+    (out / "metrics.json").write_text(dumps_json(metrics))
+    (out / "report.json").write_text(dumps_json(report))
     enc.write_encounter_table(rows, out / "encounters.csv")
     enc.write_plots(rows, specs, out, ecfg, gcfg, n_examples=examples)
 

@@ -14,11 +14,11 @@ runs everything in this process, one stage after the other.
 
 from __future__ import annotations
 
-import json
 import shutil
 import time
 from pathlib import Path
 
+from eval.jsonio import dumps_json
 from eval.trajectory import EvalError
 
 __all__ = ["AVOIDANCE_ENCOUNTERS", "run_demo", "run_demo_avoidance"]
@@ -105,7 +105,7 @@ def run_demo(
         tracking = _tracking_summary(bag, out, saa_cfg)
         timings["tracking"] = _stage(t2, c2)
         metrics["intruder_tracking"] = tracking
-        (out / "tracking.json").write_text(json.dumps(tracking, indent=2) + "\n")
+        (out / "tracking.json").write_text(dumps_json(tracking) + "\n")
         console.print(_table("Intruder detection and tracking", tracking))
         with open(out / "report.md", "a") as fh:
             fh.write("\n## Intruder detection and tracking (fused poses)\n\n| metric | value |\n|---|---|\n")
@@ -130,7 +130,7 @@ def run_demo(
     worker_cpu += timings["avoidance"]["cpu_s"] if fut is not None else 0.0
     timings["total"] = {"wall_s": time.perf_counter() - t_all, "cpu_s": time.process_time() - c_all + worker_cpu}
     metrics["timings"] = timings
-    (out / "timings.json").write_text(json.dumps(timings, indent=2) + "\n")
+    (out / "timings.json").write_text(dumps_json(timings) + "\n")
     console.print("time (wall / CPU s): " + ", ".join(
         f"{k} {v['wall_s']:.1f} / {v['cpu_s']:.1f}" for k, v in timings.items()))
     console.print(f"report: {out / 'report.md'}")
@@ -206,8 +206,8 @@ def run_demo_avoidance(out_dir: str, encounters: int, seed: int) -> dict:
     specs = enc.generate_encounters(encounters, seed, ecfg, None)
     rows = enc.run_battery(specs, ecfg, gcfg, workers=1)
     metrics, report = enc.aggregate(rows)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=True))
-    (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True))
+    (out / "metrics.json").write_text(dumps_json(metrics))
+    (out / "report.json").write_text(dumps_json(report))
     enc.write_encounter_table(rows, out / "encounters.csv")
     enc.write_plots(rows, specs, out, ecfg, gcfg, n_examples=3)
     keys = ("nmac_rate", "lowc_rate", "risk_ratio_nmac", "min_sep_p5_m", "max_dev_p95_m", "return_time_p95_s")

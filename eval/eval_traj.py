@@ -8,8 +8,6 @@ estimated states and the truth is kept in memory.
 
 from __future__ import annotations
 
-import json
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -17,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from eval.jsonio import dumps_json
 from eval.trajectory import (
     EvalError,
     Trajectory,
@@ -314,21 +313,6 @@ def evaluate_run(run: RunResult, opts: EvalOptions) -> tuple[dict, dict]:
     return metrics, arrays
 
 
-def _json_safe(obj):
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float | np.floating):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
-
-
 def _truth_at_estimate_stamps(arrays: dict) -> Trajectory:
     """The associated truth of every estimate, merged on the union of their stamps."""
     parts = [a["ref_raw"] for k, a in arrays.items() if not k.startswith("_")]
@@ -347,7 +331,7 @@ def write_outputs(out_dir: Path, metrics: dict, arrays: dict, run: RunResult, co
     from eval.tum import write_tum
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2) + "\n")
+    (out_dir / "metrics.json").write_text(dumps_json(metrics) + "\n")
     for name, est in run.estimates.items():
         write_tum(out_dir / f"{name}.tum", est)
     # truth.tum holds the truth at every estimate stamp (interpolated exactly as the metrics did), so that evo's
