@@ -96,7 +96,8 @@ def track_eval(
             console.print(f"{path.name}: {tr.glitches} motion-capture glitch sample(s) dropped (faster than "
                           f"{cfg.max_speed_mps:g} m/s against their neighbours)")
         if detections:
-            dropped = te.attach_detections(tr, te.read_detections_csv(detections[i]))
+            source = f"detections file {detections[i]} (for track file {path})"
+            dropped = te.attach_detections(tr, te.read_detections_csv(detections[i]), source)
             if dropped:
                 console.print(f"{path.name}: {dropped} detection(s) outside the track's time span ignored")
         else:

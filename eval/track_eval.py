@@ -29,7 +29,6 @@ truth at ``t + h`` is valid.
 from __future__ import annotations
 
 import csv
-import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -38,6 +37,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from eval.jsonio import dumps_json
 from hw.errors import ReaderError, SaaError
 from hw.recording import SkipCounter
 from saa_perception.detection_model import DetectionModel, DetectionModelConfig
@@ -251,6 +251,8 @@ def read_detections_csv(path: Path) -> dict[int, list[Detection]]:
             except SaaError as err:
                 raise TrackFileError(f"detections file {path}, line {line_no}: {err}") from err
             scans.setdefault(t, []).append(det)
+    if not scans:
+        raise TrackFileError(f"detections file {path}: no data rows")
     return scans
 
 
@@ -324,9 +326,11 @@ def simulate_detections(track: TrackData, cfg: EvalConfig, model: DetectionModel
     ]
 
 
-def attach_detections(track: TrackData, scans: dict[int, list[Detection]]) -> int:
+def attach_detections(track: TrackData, scans: dict[int, list[Detection]], source: str = "detections") -> int:
     """Use detections from a file (e.g. a simulated flight) for ``track``: each joins the first scan at or after its
-    time (``t_{k-1} < t_det <= t_k``). Returns how many fell outside the track's time span and were dropped."""
+    time (``t_{k-1} < t_det <= t_k``). Returns how many fell outside the track's time span and were dropped; none
+    inside it is an error (``source`` names the file: its clock or its pairing with the track is wrong), since every
+    tracker would score NaN."""
     g = track.t_ns
     track.detections = [[] for _ in range(g.size)]
     dropped = 0
@@ -336,6 +340,11 @@ def attach_detections(track: TrackData, scans: dict[int, list[Detection]]) -> in
             dropped += len(dets)
             continue
         track.detections[k].extend(dets)
+    if scans and dropped == sum(len(d) for d in scans.values()):
+        raise TrackFileError(
+            f"{source}: none of its {dropped} detection(s) (t_ns {min(scans)}..{max(scans)}) falls in the time span "
+            f"of track {track.name} (t_ns {int(g[0])}..{int(g[-1])})"
+        )
     return dropped
 
 
@@ -586,8 +595,9 @@ def write_outputs(out_dir: Path, tracks: Sequence[TrackData], res: dict, logs: d
 
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    (out_dir / "metrics.json").write_text(json.dumps(metrics_json(res, len(tracks)), indent=2))
-    (out_dir / "details.json").write_text(json.dumps(res, indent=2))
+    # a figure that could not be computed (no scored scan, no update) is null, never a bare NaN
+    (out_dir / "metrics.json").write_text(dumps_json(metrics_json(res, len(tracks))))
+    (out_dir / "details.json").write_text(dumps_json(res))
     (out_dir / "config.json").write_text(cfg.model_dump_json(indent=2))
     written += [out_dir / "metrics.json", out_dir / "details.json", out_dir / "config.json"]
     colours = {"factor_graph": "tab:blue", "thesis_kf": "tab:red", "cv_kf": "tab:green", "hold_last": "tab:gray"}

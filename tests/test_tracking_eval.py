@@ -244,3 +244,44 @@ def test_cli_prints_the_dropped_and_skipped_samples(tmp_path, monkeypatch, capsy
     per = json.loads((tmp_path / "o" / "details.json").read_text())["per_track"]["k"]
     assert per["glitches_dropped"] == 1
     assert per["samples_skipped"] == {"stamp(s) more than 1 s off both neighbours": 1}
+
+
+def _strict_json(text):
+    """json.loads that fails on the bare NaN / Infinity words JSON does not have."""
+
+    def refuse(word):
+        raise AssertionError(f"not JSON: {word}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_detections_that_give_nothing_usable_are_an_error(tmp_path):
+    # before: exit 0, an all-NaN table and a metrics.json of 28 NaN literals
+    t = np.arange(0, 3, 0.01)
+    tr = te.load_track(_write_track(tmp_path / "s.csv", t + 10.0, _figure_eight(t)), _small_cfg())
+    (tmp_path / "h.csv").write_text("t_ns,x,y,z\n")
+    with pytest.raises(te.TrackFileError, match=r"h.csv: no data rows$"):
+        te.read_detections_csv(tmp_path / "h.csv")
+    (tmp_path / "off.csv").write_text("t_ns,x,y,z\n1000000000,1,2,3\n1100000000,1,2,3\n")
+    with pytest.raises(te.TrackFileError, match=r"^detections file off.csv: none of its 2 detection\(s\) \(t_ns "
+                                                r"1000000000..1100000000\) falls in the time span of track s \(t_ns "
+                                                r"10000000000..12900000000\)$"):
+        te.attach_detections(tr, te.read_detections_csv(tmp_path / "off.csv"), "detections file off.csv")
+
+
+def test_metrics_without_a_figure_are_null_never_nan(tmp_path):
+    from eval.jsonio import dumps_json
+
+    assert dumps_json({"a": float("nan"), "b": [np.float32(np.inf), np.int64(3)], "c": np.array([1.5, np.nan])},
+                      indent=None) == '{"a": null, "b": [null, 3], "c": [1.5, null]}'
+    # a target never detected: no tracker has a track, every error figure is undefined
+    t = np.arange(0, 3, 0.01)
+    cfg = _small_cfg(pd_override=0.0, clutter_rate=0.0)
+    tr = te.load_track(_write_track(tmp_path / "s.csv", t + 10.0, _figure_eight(t)), cfg)
+    te.simulate_detections(tr, cfg, te.default_detection_model(cfg), np.random.default_rng(0))
+    res, logs = te.evaluate([tr], cfg)
+    assert math.isnan(res["overall"]["factor_graph"]["pos_rmse_m"])
+    te.write_outputs(tmp_path / "o", [tr], res, logs, cfg)
+    m = _strict_json((tmp_path / "o" / "metrics.json").read_text())
+    assert m["factor_graph"]["pos_rmse_m"] is None and m["tracks"] == 1
+    _strict_json((tmp_path / "o" / "details.json").read_text())
