@@ -207,6 +207,8 @@ def project_lidar(
     size = _parse_size(image_size)  # options first, before any file is read
     con = Console()
     cloud = read_pcd(pcd)
+    if cloud.points_xyz.shape[0] == 0:
+        raise ReaderError(f"{pcd}: no finite point to project ({cloud.n_dropped} non-finite point(s) dropped)")
     img = read_image(image)
     try:
         intr = CameraIntrinsics(**read_intrinsics_fields(intrinsics, size))
@@ -217,6 +219,12 @@ def project_lidar(
     pc = transform_points(T, cloud.points_xyz)
     proj = project_pinhole(pc, intr, cfg.fusion)
     sph = SphericalFovModel.matched_to(intr).project(pc, cfg.fusion.min_depth_m)
+    if proj.n_valid == 0:
+        # overlays and an edge score of nothing would look like a result
+        raise ProjectionError(
+            f"none of the {pc.shape[0]} points of {pcd} projects into the {intr.width_px}x{intr.height_px} image with "
+            f"{intrinsics} and {extrinsic} (spherical model: {sph.n_valid}); check the extrinsic and the distortion"
+        )
     out.mkdir(parents=True, exist_ok=True)
     _write_config(out, cfg)
     write_image(out / "overlay_pinhole.png", overlay_points(img, proj, intr))
@@ -240,8 +248,11 @@ def project_lidar(
         con.print(f"models agree within 5 deg of the axis: median {np.median(diff[central]):.2f} px,"
                   f" max {diff[central].max():.2f} px ({int(central.sum())} points); over the whole image median"
                   f" {np.median(diff):.1f} px, max {diff.max():.1f} px")
-    con.print(f"edge alignment (mean |dI/du| at depth edges, higher is better): {score:.1f} with the extrinsic; "
-              + ", ".join(f"{k}: {v:.1f}" for k, v in perturbed.items()))
+    def fmt(v: float) -> str:
+        return f"{v:.1f}" if np.isfinite(v) else "n/a (no depth edge)"
+
+    con.print(f"edge alignment (mean |dI/du| at depth edges, higher is better): {fmt(score)} with the extrinsic; "
+              + ", ".join(f"{k}: {fmt(v)}" for k, v in perturbed.items()))
     con.print(f"wrote {out}/overlay_pinhole.png, overlay_spherical.png, colored_cloud.ply")
 
 

@@ -99,17 +99,35 @@ def read_pcd(path) -> PcdCloud:
         if k not in header:
             raise ReaderError(f"{p}: PCD header has no {k} line")
     fields = header["FIELDS"]
-    count = [int(c) for c in header.get("COUNT", ["1"] * len(fields))]
+    per_field = {k: header.get(k, ["1"] * len(fields) if k == "COUNT" else None) for k in ("SIZE", "TYPE", "COUNT")}
+    for k, vals in per_field.items():
+        if len(vals) != len(fields):
+            raise ReaderError(f"{p}: PCD {k} has {len(vals)} entries for the {len(fields)} FIELDS ({' '.join(fields)})")
+    count = [_pcd_whole(p, "COUNT", c) for c in per_field["COUNT"]]
     if any(c != 1 for c in count):
         raise ReaderError(f"{p}: PCD fields with COUNT > 1 are not supported ({dict(zip(fields, count, strict=False))})")
+    dtypes = []
+    for f, t, s in zip(fields, per_field["TYPE"], per_field["SIZE"], strict=True):
+        key = (t.upper(), _pcd_whole(p, "SIZE", s))
+        if key not in _PCD_TYPES:
+            raise ReaderError(f"{p}: PCD field {f}: TYPE {t} SIZE {s} is not a PCD type (F 4/8, I or U 1/2/4/8)")
+        dtypes.append((f, _PCD_TYPES[key]))
     for f in ("x", "y", "z"):
         if f not in fields:
             raise ReaderError(f"{p}: PCD has no field {f!r} (fields: {' '.join(fields)})")
-    n = int(header["POINTS"][0])
-    kind = header["DATA"][0].lower()
+    if len(header["POINTS"]) != 1:
+        raise ReaderError(f"{p}: PCD POINTS {' '.join(header['POINTS'])!r} is not one whole number")
+    n = _pcd_whole(p, "POINTS", header["POINTS"][0])
+    if "WIDTH" in header and "HEIGHT" in header:
+        w, h = (_pcd_whole(p, k, " ".join(header[k])) for k in ("WIDTH", "HEIGHT"))
+        if w * h != n:
+            raise ReaderError(f"{p}: PCD WIDTH {w} x HEIGHT {h} is not its POINTS {n}")
+    kind = header["DATA"][0].lower() if header["DATA"] else ""
     try:
         if kind == "ascii":
             lines = raw[pos:].decode("ascii").splitlines()
+            if n and not any(ln.strip() for ln in lines):
+                raise ReaderError(f"{p}: PCD header declares {n} points, but there are no points after the header")
             try:
                 arr = np.loadtxt(lines, dtype=np.float64, ndmin=2) if n else np.zeros((0, len(fields)))
             except ValueError:
@@ -118,9 +136,16 @@ def read_pcd(path) -> PcdCloud:
                 raise ReaderError(f"{p}: PCD says {n} points of {len(fields)} fields, data holds {arr.shape}")
             cols = {f: arr[:, i] for i, f in enumerate(fields)}
         elif kind == "binary":
-            dt = np.dtype([(f, _PCD_TYPES[(t, int(s))]) for f, t, s in zip(fields, header["TYPE"], header["SIZE"], strict=True)])
-            if len(raw) - pos < n * dt.itemsize:
-                raise ReaderError(f"{p}: PCD binary data truncated: {len(raw) - pos} bytes for {n} points of {dt.itemsize}")
+            dt = np.dtype(dtypes)
+            need, have = n * dt.itemsize, len(raw) - pos
+            if n and have == 0:
+                raise ReaderError(f"{p}: PCD header declares {n} points, but there are no points after the header")
+            if have < need:
+                raise ReaderError(f"{p}: PCD binary data truncated: {have} bytes for {n} points of {dt.itemsize}")
+            if raw[pos + need :].strip():
+                # ASCII rows under a DATA binary line (or the wrong POINTS / SIZE) would read as garbage points
+                raise ReaderError(f"{p}: PCD binary data is {have} bytes, but {n} points of {dt.itemsize} bytes are "
+                                  f"{need}: the data does not match the header (is the DATA line right?)")
             rec = np.frombuffer(raw, dtype=dt, count=n, offset=pos)
             cols = {f: rec[f].astype(np.float64) for f in fields}
         else:
@@ -131,6 +156,13 @@ def read_pcd(path) -> PcdCloud:
     ok = np.isfinite(xyz).all(axis=1)
     inten = cols.get("intensity")
     return PcdCloud(xyz[ok], None if inten is None else inten[ok].astype(np.float32), int(n - ok.sum()))
+
+
+def _pcd_whole(p: Path, key: str, text: str) -> int:
+    """A whole number >= 0 of the PCD header (POINTS, WIDTH, HEIGHT, SIZE, COUNT), or an error naming the line."""
+    if not text.isdigit():
+        raise ReaderError(f"{p}: PCD {key} {text!r} is not a whole number")
+    return int(text)
 
 
 def _pcd_ascii_problem(p: Path, lines: list[str], n: int, n_fields: int) -> str:

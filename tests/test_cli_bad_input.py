@@ -444,3 +444,71 @@ def test_eval_traj_external_estimate_with_bad_poses(shared_data, tmp_path, monke
     assert one_error(monkeypatch, capsys, "eval-traj", bag, "--out", tmp_path / "o", "--estimate", zq) == (
         f"saa: error: {zq}: pose #2 has a zero or non-finite quaternion"
     )
+
+
+def test_pcd_header_is_checked_against_itself(tmp_path):
+    import warnings
+
+    from hw.camera_files import read_pcd
+    from hw.errors import ReaderError
+
+    head = ("VERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH 3\nHEIGHT 1\n"
+            "POINTS 3\n")
+    rows = "1 2 3 4\n5 6 7 8\n9 10 11 12\n"
+    # before: each of these was accepted (the WIDTH one only because it was never read)
+    for old, new, msg in (
+        ("TYPE F F F F", "TYPE F F F Q", r"PCD field intensity: TYPE Q SIZE 4 is not a PCD type"),
+        ("COUNT 1 1 1 1", "COUNT 1 1 1", r"PCD COUNT has 3 entries for the 4 FIELDS \(x y z intensity\)$"),
+        ("WIDTH 3", "WIDTH 3x", r"PCD WIDTH '3x' is not a whole number$"),
+        ("WIDTH 3", "WIDTH 4", r"PCD WIDTH 4 x HEIGHT 1 is not its POINTS 3$"),
+        ("POINTS 3", "POINTS 3x", r"PCD POINTS '3x' is not a whole number$"),  # before: a ValueError traceback
+    ):
+        (tmp_path / "h.pcd").write_text(head.replace(old, new) + "DATA ascii\n" + rows)
+        with pytest.raises(ReaderError, match=r"h.pcd: " + msg):
+            read_pcd(tmp_path / "h.pcd")
+    # header only: before "data holds (0, 1)" after a numpy UserWarning line
+    for kind in ("ascii", "binary"):
+        (tmp_path / "e.pcd").write_text(head + f"DATA {kind}\n")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            with pytest.raises(ReaderError, match=r"e.pcd: PCD header declares 3 points, but there are no points "
+                                                  r"after the header$"):
+                read_pcd(tmp_path / "e.pcd")
+    # ASCII rows under a DATA binary line: before, 3 garbage points read from the text's bytes
+    (tmp_path / "l.pcd").write_text(head + "DATA binary\n" + rows * 2)
+    with pytest.raises(ReaderError, match=r"l.pcd: PCD binary data is 54 bytes, but 3 points of 16 bytes are 48: "
+                                          r"the data does not match the header"):
+        read_pcd(tmp_path / "l.pcd")
+
+
+def test_project_lidar_refuses_when_nothing_projects(tmp_path, monkeypatch, capsys):
+    import json
+
+    import cv2
+
+    img = tmp_path / "i.png"
+    cv2.imwrite(str(img), np.full((48, 64, 3), 128, np.uint8))
+    intr = tmp_path / "k.json"
+    K = [[50.0, 0.0, 32.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]]
+    intr.write_text(json.dumps({"cam": {"param": {"img_dist_w": 64, "img_dist_h": 48, "cam_K": {"data": K},
+                                                  "cam_dist": {"data": [[0.0, 0.0, 0.0, 0.0]]}}}}))
+    ext = tmp_path / "e.json"
+    ext.write_text(json.dumps({"x": {"param": {"sensor_calib": {"data": np.eye(4).tolist()}}}}))
+    head = "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n"
+    pcd = tmp_path / "c.pcd"
+    out = tmp_path / "o"
+    args = ["project-lidar", "--pcd", pcd, "--image", img, "--intrinsics", intr, "--extrinsic", ext, "--out", out]
+    # before: "0 points (2 non-finite dropped) ... edge alignment nan", overlays written, exit 0
+    pcd.write_text(head + "nan nan nan\nnan 0 1\n")
+    assert one_error(monkeypatch, capsys, *args) == (
+        f"saa: error: {pcd}: no finite point to project (2 non-finite point(s) dropped)"
+    )
+    pcd.write_text(head + "0 0 -5\n1 0 -5\n")  # both behind the camera
+    assert one_error(monkeypatch, capsys, *args) == (
+        f"saa: error: none of the 2 points of {pcd} projects into the 64x48 image with {intr} and {ext} "
+        f"(spherical model: 0); check the extrinsic and the distortion"
+    )
+    assert not out.exists()
+    pcd.write_text(head + "0 0 5\n0.5 0 5\n")  # in view: a run, its edge score n/a without a depth edge
+    code, stdout, _ = run_saa(monkeypatch, capsys, *args)
+    assert code == 0 and "pinhole: 2 in the 64x48 image" in stdout and "nan" not in stdout
