@@ -35,8 +35,9 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from hw.config_base import StrictConfig
 from hw.errors import ConfigError, ReaderError, SaaError
 
 __all__ = [
@@ -90,10 +91,8 @@ class VelocitySetpoint:
         object.__setattr__(self, "yaw_rate_radps", yr)
 
 
-class AutopilotParams(BaseModel):
+class AutopilotParams(StrictConfig):
     """Response limits and timeouts of one autopilot (SI units)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     kind: Literal["arducopter", "px4"]
     delay_s: float = Field(ge=0.0, le=1.0, description="setpoint to first response (transport + control loop), s")

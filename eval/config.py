@@ -15,9 +15,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
 
 from hw.camera_live import CameraLiveConfig
+from hw.config_base import StrictConfig
 from hw.errors import ConfigError
 from hw.lidar_udp import LidarUdpConfig
 from hw.mavlink import MavlinkConfig
@@ -36,8 +37,7 @@ __all__ = [
 _RIG_SECTIONS = ("nav",)
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+_Strict = StrictConfig  # extra keys forbidden, frozen, floats finite
 
 
 class RecordConfig(_Strict):
@@ -109,12 +109,10 @@ class LiveConfig(_Strict):
 LIVE_KEYS = tuple(LiveConfig.model_fields)
 
 
-class SaaConfig(BaseModel):
+class SaaConfig(StrictConfig):
     """Root configuration. Sections: rig (sensors and mountings), nav (localizer), perception (segmentation and
     intruder detection), tracker (intruder tracking), guidance (trajectory and avoidance), live (the
     companion-computer mode's links, drivers, supervisor and recording)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     rig: RigConfig = RigConfig()
     nav: NavConfig = NavConfig()
@@ -140,7 +138,10 @@ class SaaConfig(BaseModel):
             return data
         data = dict(data)
         rig = data.get("rig", {})
-        rig_obj = rig if isinstance(rig, RigConfig) else RigConfig.model_validate(rig or {})
+        try:
+            rig_obj = rig if isinstance(rig, RigConfig) else RigConfig.model_validate(rig or {})
+        except ValidationError:
+            return data  # the rig field's own validation reports it, under "rig."
         for name in _RIG_SECTIONS:
             sec = data.get(name)
             if sec is None:

@@ -26,7 +26,12 @@ def one_line(text: object) -> str:
 
 def validation_text(err: ValidationError) -> str:
     """A pydantic error as ``field.path: message; ...`` on one line (no URLs, no input dumps)."""
-    return "; ".join(f"{'.'.join(str(x) for x in e['loc']) or '(root)'}: {e['msg']}" for e in err.errors())
+
+    def msg(e) -> str:
+        # StrictConfig's finiteness rule; pydantic says "Input should be a finite number"
+        return f"must be finite, got {e['input']!r}" if e["type"] == "finite_number" else e["msg"]
+
+    return "; ".join(f"{'.'.join(str(x) for x in e['loc']) or '(root)'}: {msg(e)}" for e in err.errors())
 
 
 def read_yaml_mapping(path: str | Path, what: str = "config") -> dict:

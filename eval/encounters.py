@@ -41,8 +41,9 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from hw.config_base import StrictConfig
 from hw.errors import ConfigError, ReaderError
 from saa_guidance.config import GuidanceConfig
 from saa_guidance.guidance import Guidance, NavState
@@ -75,8 +76,7 @@ KINDS = ("head_on", "crossing", "overtaking", "vertical", "manoeuvring", "real_t
 CLOSING_BINS_MPS = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 100.0)
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+_Strict = StrictConfig  # extra keys forbidden, frozen, floats finite
 
 
 class EncounterConfig(_Strict):

@@ -35,9 +35,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from eval.jsonio import dumps_json
+from hw.config_base import StrictConfig
 from hw.errors import ReaderError, SaaError
 from hw.recording import SkipCounter
 from saa_perception.detection_model import DetectionModel, DetectionModelConfig
@@ -77,10 +78,8 @@ class TrackFileError(ReaderError):
     """A track or detections file that cannot be read: missing file or columns, bad numbers."""
 
 
-class EvalConfig(BaseModel):
+class EvalConfig(StrictConfig):
     """Settings of a tracking evaluation (written into the run folder)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     rate_hz: float = Field(10.0, gt=0, description="LIDAR scan rate the tracks are resampled to")
     max_gap_s: float = Field(0.25, gt=0, description="grid times inside a longer sample hole have no truth")

@@ -13,8 +13,9 @@ import time
 from collections import deque
 from collections.abc import Callable
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from hw.config_base import StrictConfig
 from hw.errors import ReaderError
 from hw.records import CameraFrame
 
@@ -25,10 +26,8 @@ class CameraLiveError(ReaderError):
     """The camera could not be opened or stopped delivering frames."""
 
 
-class CameraLiveConfig(BaseModel):
+class CameraLiveConfig(StrictConfig):
     """device: camera index (0 = first webcam), a device path (``/dev/video0``) or a video file."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     device: int | str = 0
     width_px: int | None = Field(1280, gt=0)

@@ -23,8 +23,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from hw.config_base import StrictConfig
 from hw.errors import ReaderError
 from hw.recording import SkipCounter
 from hw.records import LidarScan
@@ -53,15 +54,13 @@ class LidarUdpError(ReaderError):
     """The LIDAR sockets could not be opened or read."""
 
 
-class LidarUdpConfig(BaseModel):
+class LidarUdpConfig(StrictConfig):
     """Where the VLP-16 sends to, and how scans are cut.
 
     bind_address: local address to listen on. The VLP-16 sends to 255.255.255.255 by default, which only a socket
         bound to 0.0.0.0 (or the broadcast address) receives; use the interface's address or 127.0.0.1 otherwise.
     sensor_address: accept datagrams only from this source address (None: any).
     """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     bind_address: str = "0.0.0.0"
     data_port: int = Field(2368, ge=0, le=65535, description="0: any free port (tests)")

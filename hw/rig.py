@@ -10,8 +10,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
+from hw.config_base import StrictConfig
 from hw.records import check_transform
 
 __all__ = ["CameraModel", "ImuNoise", "LidarModel", "RigConfig", "transform_from_xyz_rpy"]
@@ -34,8 +35,7 @@ def transform_from_xyz_rpy(xyz_m, rpy_rad) -> np.ndarray:
     return T
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+_Strict = StrictConfig  # extra keys forbidden, frozen, floats finite
 
 
 class Extrinsic(_Strict):

@@ -21,8 +21,9 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
+from hw.config_base import StrictConfig
 from hw.errors import ConfigError, ReaderError
 from hw.recording import SkipCounter
 from hw.records import GnssFix, ImuSample, Record
@@ -57,10 +58,8 @@ def packet_bytes(groups: dict[str, list[str]]) -> int:
     return n
 
 
-class VnSerialConfig(BaseModel):
+class VnSerialConfig(StrictConfig):
     """The VN-200's serial port and binary outputs."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     port: str = "/dev/ttyUSB0"
     baud: int = Field(230400, gt=0, description="the sensor's configured baud rate (register 5)")

@@ -12,8 +12,9 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
+from hw.config_base import StrictConfig
 from hw.errors import ConfigError
 
 __all__ = [
@@ -28,8 +29,7 @@ __all__ = [
 Policy = Literal["none", "potential_field", "predictive"]
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+_Strict = StrictConfig  # extra keys forbidden, frozen, floats finite
 
 
 class VehicleLimits(_Strict):

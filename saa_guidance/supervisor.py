@@ -32,8 +32,9 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
+from hw.config_base import StrictConfig
 from hw.errors import SaaError
 
 __all__ = [
@@ -70,10 +71,8 @@ class Action(enum.StrEnum):
     HOLD = "hold"  # send zero velocity and zero yaw rate
 
 
-class SupervisorConfig(BaseModel):
+class SupervisorConfig(StrictConfig):
     """Limits and choices of the supervisor (seconds)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     lidar_timeout_s: float = Field(0.5, gt=0.0)
     imu_timeout_s: float = Field(0.1, gt=0.0)

@@ -11,8 +11,9 @@ import math
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
+from hw.config_base import StrictConfig
 from hw.errors import ConfigError
 from hw.records import check_transform
 from hw.rig import RigConfig
@@ -34,8 +35,7 @@ Matrix4 = tuple[
 ]
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+_Strict = StrictConfig  # extra keys forbidden, frozen, floats finite
 
 
 class KissSettings(_Strict):

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import math
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
+from hw.config_base import StrictConfig
 from hw.errors import SaaError
 
 __all__ = [
@@ -31,8 +32,7 @@ class PerceptionError(SaaError, ValueError):
     """Bad input to a perception algorithm (empty or non-finite cloud, wrong image size, inconsistent calibration)."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+_Strict = StrictConfig  # extra keys forbidden, frozen, floats finite
 
 
 class SegmentationConfig(_Strict):

@@ -51,8 +51,9 @@ from collections.abc import Sequence
 from dataclasses import replace
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
+from hw.config_base import StrictConfig
 from hw.errors import SaaError
 from hw.rig import LidarModel
 from saa_perception.types import Detection
@@ -72,8 +73,7 @@ class DetectionModelError(SaaError, ValueError):
     """Bad input to the detection model (shapes, non-finite values, unknown target, times out of order)."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+_Strict = StrictConfig  # extra keys forbidden, frozen, floats finite
 
 
 class Slab(_Strict):

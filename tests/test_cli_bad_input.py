@@ -512,3 +512,51 @@ def test_project_lidar_refuses_when_nothing_projects(tmp_path, monkeypatch, caps
     pcd.write_text(head + "0 0 5\n0.5 0 5\n")  # in view: a run, its edge score n/a without a depth edge
     code, stdout, _ = run_saa(monkeypatch, capsys, *args)
     assert code == 0 and "pinhole: 2 in the 64x48 image" in stdout and "nan" not in stdout
+
+
+
+def _show_error(monkeypatch, capsys, p, text: str) -> str:
+    p.write_text(text)
+    return one_error(monkeypatch, capsys, "config", "show", "--config", p)
+
+
+def test_configs_refuse_non_finite_floats(tmp_path, monkeypatch, capsys):
+    import math
+
+    from pydantic import BaseModel, ValidationError
+
+    import eval.config  # noqa: F401 - imports every section
+    from hw.config_base import StrictConfig
+    from saa_perception.tracking.config import TrackerConfig
+
+    p = tmp_path / "c.yaml"
+    # before: all three accepted and printed as .inf
+    assert _show_error(monkeypatch, capsys, p, "rig:\n  lidar:\n    rpm: .inf\n") == (
+        f"saa: error: {p}: invalid configuration: rig.lidar.rpm: must be finite, got inf"
+    )
+    assert _show_error(monkeypatch, capsys, p, "nav:\n  kiss:\n    voxel_size_m: .inf\n").endswith(
+        "invalid configuration: nav.kiss.voxel_size_m: must be finite, got inf"
+    )
+    assert _show_error(monkeypatch, capsys, p, "tracker:\n  lag_s: .inf\n").endswith(
+        "invalid configuration: tracker.lag_s: must be finite, got inf"
+    )
+    # before: "Input should be greater than 0" / "less than or equal to 1000"
+    assert _show_error(monkeypatch, capsys, p, "tracker:\n  q_jerk: .nan\n").endswith(
+        "invalid configuration: tracker.q_jerk: must be finite, got nan"
+    )
+
+    # every config model of the project derives from the one strict base (MavlinkConfig's module is not ours here)
+    def subclasses(c):
+        for s in c.__subclasses__():
+            yield s
+            yield from subclasses(s)
+
+    ours = ("hw", "saa_nav", "saa_perception", "saa_guidance", "eval")
+    models = [m for m in subclasses(BaseModel) if m.__module__.split(".")[0] in ours]
+    loose = sorted(m.__name__ for m in models if not issubclass(m, StrictConfig))
+    assert loose == ["MavlinkConfig"], loose
+    # the one field where inf means something (no metric cap on the gate) keeps it; NaN still fails
+    assert TrackerConfig(max_innovation_m=math.inf).max_innovation_m == math.inf
+    with pytest.raises(ValidationError):
+        TrackerConfig(max_innovation_m=math.nan)
+

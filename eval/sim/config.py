@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, model_validator
+from pydantic import Field, FiniteFloat, model_validator
 
+from hw.config_base import StrictConfig
 from hw.rig import CameraModel, RigConfig
 
 __all__ = ["CityConfig", "FlightConfig", "GnssConfig", "IntruderConfig", "StressConfig", "sim_rig"]
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+_Strict = StrictConfig  # extra keys forbidden, frozen, floats finite
 
 
 def sim_rig() -> RigConfig:

@@ -52,12 +52,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from eval.sim.lidar import simulate_sweep, sweep_pattern
 from eval.sim.raycast import HeightfieldGround
 from eval.sim.scene import Scene, SceneBuilder
 from eval.sim.trajectory import se3_exp, se3_log
+from hw.config_base import StrictConfig
 from hw.errors import ConfigError, ReaderError
 from hw.records import GnssFix, ImuSample, PoseStamped, Record
 from hw.rig import LidarModel
@@ -71,10 +72,8 @@ LIDAR_HEIGHT_ABOVE_ROAD_M = 1.73  # KITTI setup: the Velodyne's height above the
 _DROPOUT_POSE_MARGIN_S = 0.15
 
 
-class KittiReplayConfig(BaseModel):
+class KittiReplayConfig(StrictConfig):
     """Options of the KITTI replay."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     seed: int = 0
     duration_s: float | None = Field(None, gt=0, description="replay only the first S seconds of the truth")

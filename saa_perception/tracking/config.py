@@ -12,8 +12,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
+from hw.config_base import StrictConfig
 from saa_perception.tracking.estimators import PredictiveEstimator
 from saa_perception.tracking.factor_graph import DEFAULT_P0_SIGMAS, ConstantJerkChain
 from saa_perception.tracking.filters import ConstantVelocityKF, HoldLastDetection, ThesisKF
@@ -35,10 +36,8 @@ TRACKER_KINDS = ("factor_graph", "thesis_kf", "cv_kf", "hold_last")
 VLP16_CONFIRM_M_OF_N: tuple[int, int] = (2, 15)
 
 
-class TrackerConfig(BaseModel):
+class TrackerConfig(StrictConfig):
     """Every tracker parameter, with the defaults used by ``saa track-eval``."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     kind: Literal["factor_graph", "thesis_kf", "cv_kf", "hold_last"] = "factor_graph"
     q_jerk: float = Field(1.0, gt=0, description="jerk-rate density of the chain, m^2/s^7")
@@ -59,6 +58,7 @@ class TrackerConfig(BaseModel):
     max_innovation_m: float = Field(
         4.0,
         gt=0,
+        allow_inf_nan=True,  # inf has a meaning here (no cap); NaN still fails gt=0
         description="largest distance (m) between a track's prediction and a detection it may take, whatever its "
         "covariance: a coasting track's chi-square gate grows to metres and would take clutter that far away "
         "(inf: chi-square gate only). Battery, 1000 encounters seed 7, predictive envelope NMACs: inf 28, 4 m 26, "
