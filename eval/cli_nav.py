@@ -15,14 +15,10 @@ from eval.cli_bench import bench_app
 
 def _load_nav_config(config: Path | None):
     """NavConfig from an optional YAML file (defaults: the thesis rig)."""
-    import yaml
-
+    from eval.config_files import load_model_yaml
     from saa_nav import NavConfig
 
-    if config is None:
-        return NavConfig()
-    with open(config) as fh:
-        return NavConfig.from_yaml_dict(yaml.safe_load(fh))
+    return load_model_yaml(NavConfig, config, "nav config")
 
 
 def _nav_config(config: Path | None, rec):

@@ -35,14 +35,19 @@ def validation_text(err: ValidationError) -> str:
 
 
 def read_yaml_mapping(path: str | Path, what: str = "config") -> dict:
-    """The top-level mapping of a YAML file (an empty file is ``{}``); errors name the file and the problem."""
+    """The top-level mapping of a YAML file (an empty file is ``{}``); errors name the file and the problem, a key
+    given twice in one mapping included (:func:`hw.config_base.load_yaml`)."""
     import yaml
 
+    from hw.config_base import load_yaml
+
     p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(f"{what} file {p} is a directory, expected a YAML file")
     if not p.is_file():
         raise FileNotFoundError(f"{what} file not found: {p}")
     try:
-        data = yaml.safe_load(p.read_text())
+        data = load_yaml(p.read_text())
     except UnicodeDecodeError as err:
         raise ConfigError(f"{p}: not a text (YAML) file: byte {err.start} is not UTF-8") from err
     except yaml.YAMLError as err:

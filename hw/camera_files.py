@@ -325,9 +325,11 @@ def write_intrinsics_yaml(path, intr, rms_px: float | None = None, per_image_rms
 def _intrinsics_yaml_fields(path) -> dict:
     import yaml
 
+    from hw.config_base import load_yaml
+
     p = _exists(path)
     try:
-        doc = yaml.safe_load(p.read_text())
+        doc = load_yaml(p.read_text())
     except UnicodeDecodeError as err:
         raise ReaderError(f"{p}: not a YAML text file (byte {err.start} is not UTF-8)") from err
     except yaml.YAMLError as err:

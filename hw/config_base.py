@@ -1,17 +1,49 @@
-"""What every configuration shares: the strict pydantic base model.
+"""What every configuration shares: the strict pydantic base model and the YAML loader.
 
 ``StrictConfig``: unknown keys are errors, a config is frozen, and every float must be finite (``None`` is how a
 config says "off"; the one field that gives infinity a meaning says so with ``Field(allow_inf_nan=True)``).
+``load_yaml``: ``yaml.safe_load`` that refuses a key given twice in one mapping (plain PyYAML keeps the last value
+silently: two ``rig:`` blocks would fly the second rig without a word).
 """
 
 from __future__ import annotations
 
+import yaml
 from pydantic import BaseModel, ConfigDict
 
-__all__ = ["StrictConfig"]
+__all__ = ["StrictConfig", "load_yaml"]
 
 
 class StrictConfig(BaseModel):
     """Base of the configuration models: extra keys forbidden, frozen, floats finite."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader whose mappings refuse a duplicate key (merge keys ``<<`` may still be overridden, as YAML says)."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            first: dict = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    hash(key)
+                except TypeError:
+                    continue  # the base class reports an unhashable key
+                if key in first:
+                    raise yaml.constructor.ConstructorError(
+                        "while constructing a mapping", node.start_mark,
+                        f"duplicate key {key!r} (first at line {first[key].line + 1})", key_node.start_mark,
+                    )
+                first[key] = key_node.start_mark
+        return super().construct_mapping(node, deep=deep)
+
+
+def load_yaml(text: str):
+    """``yaml.safe_load(text)``, except that a key given twice in one mapping raises a ``yaml.MarkedYAMLError``
+    whose mark is the second occurrence."""
+    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass

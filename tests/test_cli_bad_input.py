@@ -560,3 +560,29 @@ def test_configs_refuse_non_finite_floats(tmp_path, monkeypatch, capsys):
     with pytest.raises(ValidationError):
         TrackerConfig(max_innovation_m=math.nan)
 
+
+def test_config_yaml_refuses_duplicate_keys_and_names_a_directory(tmp_path, monkeypatch, capsys):
+    from hw.config_base import load_yaml
+
+    p = tmp_path / "c.yaml"
+    # before: the last value silently won
+    assert _show_error(monkeypatch, capsys, p, "rig:\n  gravity_mps2: 9.8\nrig:\n  gravity_mps2: 2\n") == (
+        f"saa: error: {p}: not valid YAML at line 3, column 1: duplicate key 'rig' (first at line 1)"
+    )
+    assert _show_error(monkeypatch, capsys, p, "rig:\n  imu:\n    rate_hz: 200\n    rate_hz: 100\n") == (
+        f"saa: error: {p}: not valid YAML at line 4, column 5: duplicate key 'rate_hz' (first at line 3)"
+    )
+    # the intrinsics YAML and saa localize's NavConfig go through the same loader
+    from hw.camera_files import read_intrinsics_fields
+    from hw.errors import ReaderError
+
+    k = tmp_path / "k.yaml"
+    k.write_text("image_width: 640\nimage_width: 320\n")
+    with pytest.raises(ReaderError, match=r"k.yaml: not valid YAML: .*duplicate key 'image_width' \(first at line 1\)"):
+        read_intrinsics_fields(k)
+    # before: "config file not found"
+    assert one_error(monkeypatch, capsys, "config", "show", "--config", tmp_path) == (
+        f"saa: error: config file {tmp_path} is a directory, expected a YAML file"
+    )
+    # merge keys may still be overridden, as YAML allows
+    assert load_yaml("a: &b {x: 1, y: 2}\nc:\n  <<: *b\n  x: 3\n")["c"] == {"x": 3, "y": 2}
