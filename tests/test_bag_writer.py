@@ -159,7 +159,7 @@ from hw.records import ImuSample
 w = BagWriter(sys.argv[1], storage=sys.argv[2], durable_every_s=1.0).open()
 k = 0
 while True:
-    w.write("/imu", ImuSample(time.time_ns(), np.array([0.0, 0.0, 9.81]), np.array([0.0, 0.0, float(k)])))
+    w.write("/imu", ImuSample(time.time_ns(), np.array([0.0, 0.0, 9.81]), np.array([0.0, 0.0, k * 1e-3])))
     k += 1
     if k == 1:
         print("writing", flush=True)
@@ -186,7 +186,7 @@ def test_sigkill_loses_at_most_about_one_second(tmp_path, storage):
     assert not (path / "metadata.yaml").exists()  # the bag was never closed
     with open_recording(path) as rec:
         got = list(rec)
-    k = [int(r.gyro_radps[2]) for r in got]
+    k = [round(r.gyro_radps[2] * 1e3) for r in got]  # the sample index, in mrad/s (within any IMU's range)
     assert k == list(range(len(k)))  # nothing lost before the last durable point, no gap
     lost_s = (t_kill - got[-1].t_ns) * 1e-9
     # durable_every_s = 1.0; the margin covers a timer tick delayed on a loaded 2-core machine
