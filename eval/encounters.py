@@ -183,37 +183,25 @@ class EncounterSpec:
 def load_uav_tracks(folder: str | Path, dt_s: float = 0.1) -> dict[str, np.ndarray]:
     """Real drone trajectories (motion capture, world frame, m) resampled to ``dt_s``: ``{file stem: (K, 3)}``.
 
-    Reads every ``*.csv`` with columns ``secs,nsecs,x,y,z``; rows out of time order are dropped (counted in the error
-    when nothing is left).
+    Reads every ``*.csv`` with columns ``secs,nsecs,x,y,z`` through :func:`eval.track_eval.read_track_csv`;
+    samples at the same time are kept once.
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"uav_tracks folder not found: {folder}")
+    from eval.track_eval import read_track_csv
+
     out: dict[str, np.ndarray] = {}
     for path in sorted(folder.glob("*.csv")):
-        with path.open(newline="") as f:
-            reader = csv.reader(f)
-            header = next(reader, None)
-            if header is None:
-                raise ReaderError(f"{path}: empty file, expected a header with secs,nsecs,x,y,z")
-            try:
-                idx = [header.index(c) for c in ("secs", "nsecs", "x", "y", "z")]
-            except ValueError as err:
-                raise ReaderError(f"{path}: header {header} lacks one of secs,nsecs,x,y,z") from err
-            rows = []
-            for line_no, row in enumerate(reader, start=2):
-                try:
-                    rows.append([float(row[i]) for i in idx])
-                except (ValueError, IndexError) as err:
-                    raise ReaderError(f"{path}: line {line_no}: cannot parse secs,nsecs,x,y,z from {row}") from err
-        a = np.array(rows)
-        if len(a) < 10:
-            raise ReaderError(f"{path}: only {len(a)} samples")
+        # the track reader of track-eval: bad fields name line and column, damaged stamps are left out
+        t_ns, xyz = read_track_csv(path)
+        if len(t_ns) < 10:
+            raise ReaderError(f"{path}: only {len(t_ns)} samples")
+        secs, nsecs = np.divmod(t_ns, 1_000_000_000)
+        a = np.column_stack([secs, nsecs, xyz]).astype(np.float64)
         t = (a[:, 0] - a[0, 0]) + a[:, 1] * 1e-9
-        keep = np.concatenate([[True], np.diff(t) > 0])
+        keep = np.concatenate([[True], np.diff(t) > 0])  # sorted: drops repeated stamps only
         t, xyz = t[keep], a[keep, 2:5]
-        keep = np.concatenate([[True], np.diff(t) > 0])  # a second pass catches duplicates exposed by the first
-        t, xyz = t[keep], xyz[keep]
         tg = np.arange(t[0], t[-1], dt_s)
         out[path.stem] = np.stack([np.interp(tg, t, xyz[:, i]) for i in range(3)], axis=1)
     if not out:

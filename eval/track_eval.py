@@ -40,7 +40,7 @@ from pydantic import Field
 from eval.jsonio import dumps_json
 from hw.config_base import StrictConfig
 from hw.errors import ReaderError, SaaError
-from hw.recording import SkipCounter
+from hw.recording import SkipCounter, drop_stamp_glitches
 from saa_perception.detection_model import DetectionModel, DetectionModelConfig
 from saa_perception.tracking import TrackerConfig, build_tracker
 from saa_perception.types import Detection
@@ -66,9 +66,9 @@ __all__ = [
 ]
 
 REQUIRED_COLUMNS = ("secs", "nsecs", "x", "y", "z")
-# The TIERS tracks' stamps only ever step forwards, by at most 1.52 s (tello_track_3); a stamp off both neighbours by
-# more than STAMP_JUMP_S is corrupt, and a hole longer than MAX_HOLE_S (a 10 Hz grid of 600 scans without truth) is
-# not one flight
+# The TIERS tracks' stamps only ever step forwards, by at most 1.52 s (tello_track_3); a stamp thrown more than
+# STAMP_JUMP_S off the stream (the samples after it do not follow it) is corrupt, and a hole longer than MAX_HOLE_S
+# (a 10 Hz grid of 600 scans without truth) is not one flight
 STAMP_JUMP_S = 1.0
 MAX_HOLE_S = 60.0
 HORIZON_KEYS = ("0.5", "1", "2", "3")
@@ -120,28 +120,14 @@ def _track_number(text: str, conv, path: Path, line_no: int, col: str):
         raise TrackFileError(f"track file {path}, line {line_no}, column {col}: {what}") from None
 
 
-def _isolated_stamps(t_ns: np.ndarray, jump_ns: int) -> np.ndarray:
-    """Samples (in file order) whose stamp is more than ``jump_ns`` from both neighbours while the neighbours agree
-    with each other: one corrupt stamp, since the samples around it show the clock did not jump. A first or last
-    sample counts when its one step goes backwards by more (forwards it could be a real gap)."""
-    bad = np.zeros(t_ns.size, dtype=bool)
-    if t_ns.size < 3:
-        return bad
-    d = np.diff(t_ns)
-    big = np.abs(d) > jump_ns
-    bad[1:-1] = big[:-1] & big[1:] & (np.abs(t_ns[2:] - t_ns[:-2]) <= jump_ns)
-    bad[0] = d[0] < -jump_ns and not big[1]
-    bad[-1] = d[-1] < -jump_ns and not big[-2]
-    return bad
-
-
 def read_track_csv(path: Path, skipped: SkipCounter | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(t_ns (N,) int64 sorted, positions (N, 3) m) from a motion-capture CSV with columns secs,nsecs,x,y,z.
 
     A field that is not a number, a NaN/inf position or an ``nsecs`` outside 0..999999999 is an error naming the
-    line and column. Damaged stamps are counted in ``skipped`` (stream: the file name) and left out: a stamp more
-    than ``STAMP_JUMP_S`` off both its neighbours in file order (which agree with each other), and a lone first or
-    last sample beyond a hole longer than ``MAX_HOLE_S``. Any other hole longer than ``MAX_HOLE_S`` is an error (two
+    line and column. Damaged stamps are counted in ``skipped`` (stream: the file name) and left out: a stamp thrown
+    more than ``STAMP_JUMP_S`` off the stream, told by the samples after it in file order
+    (:func:`hw.recording.drop_stamp_glitches`), and a lone first or last sample beyond a hole longer than
+    ``MAX_HOLE_S``. Any other hole longer than ``MAX_HOLE_S`` is an error (two
     recordings in one file: split it), never a grid across it.
     """
     path = Path(path)
@@ -189,10 +175,10 @@ def read_track_csv(path: Path, skipped: SkipCounter | None = None) -> tuple[np.n
     t = np.array(stamps, dtype=np.int64)
     pos = np.array(rows, dtype=np.float64)
     line = np.array(lines, dtype=np.int64)
-    bad = _isolated_stamps(t, int(STAMP_JUMP_S * 1e9))
-    if bad.any():
-        skipped.skip(path.name, f"stamp(s) more than {STAMP_JUMP_S:g} s off both neighbours", int(bad.sum()))
-        t, pos, line = t[~bad], pos[~bad], line[~bad]
+    # damaged stamps, told by their neighbours in file order (the readers' rule, hw.recording)
+    good = np.fromiter(drop_stamp_glitches(range(t.size), t.__getitem__, skipped, path.name, "samples",
+                                           gap_ns=int(STAMP_JUMP_S * 1e9)), dtype=np.int64, count=-1)
+    t, pos, line = t[good], pos[good], line[good]
     order = np.argsort(t, kind="stable")
     t, pos, line = t[order], pos[order], line[order]
     hole_ns = int(MAX_HOLE_S * 1e9)

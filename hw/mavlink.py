@@ -30,8 +30,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
 
+from hw.config_base import StrictConfig
 from hw.errors import ConfigError, ReaderError, SaaError
 from hw.recording import SkipCounter
 
@@ -522,7 +523,7 @@ class TlogReader:
 
 
 # --------------------------------------------------------------------------------------------------- the link
-class MavlinkConfig(BaseModel):
+class MavlinkConfig(StrictConfig):
     """How to reach the autopilot and how to behave on the link.
 
     url: pymavlink connection string: ``udpin:127.0.0.1:14540`` (listen), ``udpout:127.0.0.1:14550`` (send to),
@@ -534,8 +535,6 @@ class MavlinkConfig(BaseModel):
         every unsigned or badly signed message received is dropped.
     allow_arm: the link may send an arm command (never otherwise).
     """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     url: str = "udpin:127.0.0.1:14540"
     baud: int = Field(57600, gt=0)

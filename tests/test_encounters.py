@@ -348,7 +348,10 @@ def test_uav_track_csv_round_trip_and_bad_header(tmp_path):
     assert tr["a"].shape[1] == 3 and len(tr["a"]) == 30
     np.testing.assert_allclose(np.diff(tr["a"][:, 0]), 0.1, atol=1e-9)  # 1 m/s resampled at 10 Hz
     (d / "b.csv").write_text("secs,nsecs,x,y\n1,0,0,0\n")
-    with pytest.raises(ReaderError, match=r"b.csv: header \['secs', 'nsecs', 'x', 'y'\] lacks one of secs,nsecs,x,y,z"):
+    with pytest.raises(ReaderError, match=r"b.csv: missing column\(s\) z \(expected secs,nsecs,x,y,z\)"):
+        load_uav_tracks(d, 0.1)
+    (d / "b.csv").write_text("secs,nsecs,x,y,z\n1,0,0,0,\n")  # track-eval's reader: bad fields are named
+    with pytest.raises(ReaderError, match=r"b.csv, line 2, column z: empty"):
         load_uav_tracks(d, 0.1)
     with pytest.raises(FileNotFoundError, match="uav_tracks folder not found"):
         load_uav_tracks(tmp_path / "nope")

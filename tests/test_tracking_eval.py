@@ -194,7 +194,7 @@ def test_a_stamp_far_off_its_neighbours_is_skipped_and_counted(tmp_path):
         p = _write_track(tmp_path / "j.csv", t + 100.0, _figure_eight(t))
         _edit_row(p, 200, "secs", lambda s, j=jump: str(int(s) + j))
         tr = te.load_track(p, cfg)
-        assert tr.skipped == {("j.csv", "stamp(s) more than 1 s off both neighbours"): 1}
+        assert tr.skipped == {("j.csv", "samples with a stamp far off their neighbours"): 1}
         np.testing.assert_array_equal(tr.t_ns, clean.t_ns)
         assert np.abs(tr.truth_m - clean.truth_m).max() < 1e-3
     # the first row 1000 s behind, or the last 100000 s ahead: a lone end sample, also skipped and counted
@@ -239,11 +239,11 @@ def test_cli_prints_the_dropped_and_skipped_samples(tmp_path, monkeypatch, capsy
         main()
     assert exc.value.code in (0, None)
     out = capsys.readouterr().out
-    assert "skipped: k.csv: 1 stamp(s) more than 1 s off both neighbours" in out
+    assert "skipped: k.csv: 1 samples with a stamp far off their neighbours" in out
     assert "k.csv: 1 motion-capture glitch sample(s) dropped (faster than 20 m/s against their neighbours)" in out
     per = json.loads((tmp_path / "o" / "details.json").read_text())["per_track"]["k"]
     assert per["glitches_dropped"] == 1
-    assert per["samples_skipped"] == {"stamp(s) more than 1 s off both neighbours": 1}
+    assert per["samples_skipped"] == {"samples with a stamp far off their neighbours": 1}
 
 
 def _strict_json(text):
