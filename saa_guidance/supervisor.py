@@ -21,7 +21,9 @@ States::
 
 Pilot authority: once the vehicle has been in OFFBOARD/GUIDED, any mode other than those stops commanding at once
 and for good: the supervisor never asks for OFFBOARD/GUIDED again by itself (a new session is a restart). It never
-asks to arm unless ``allow_arm`` is set.
+asks to arm unless ``allow_arm`` is set, and never for OFFBOARD/GUIDED on a disarmed vehicle without it. A vehicle
+that is not armed is only ever sent zero velocity; with ``allow_arm`` the supervisor asks once to arm, holds until
+the heartbeat shows it armed, and stops when it has not within ``arm_timeout_s``; a disarm after that stops it.
 """
 
 from __future__ import annotations
@@ -87,6 +89,8 @@ class SupervisorConfig(StrictConfig):
     hold_mode_px4: Literal["AUTO.LOITER", "POSCTL"] = "AUTO.LOITER"
     hold_mode_ardupilot: Literal["LOITER", "BRAKE"] = "LOITER"
     allow_arm: bool = False
+    arm_timeout_s: float = Field(5.0, gt=0.0, description="allow_arm: stop when the vehicle has not armed this long "
+                                 "after the arm request (zero-velocity setpoints until it has)")
     startup_grace_s: float = Field(
         2.0, ge=0.0, description="sensors may be silent this long after start before engaging is refused"
     )
@@ -154,6 +158,8 @@ class Supervisor:
         self._hold_requested = False
         self._was_in_command = False
         self._arm_requested = False
+        self._t_arm_req: int | None = None
+        self._armed_seen = False  # armed while in OFFBOARD/GUIDED: a disarm after that ends commanding
         self.history: list[tuple[int, str, str]] = []  # (t_ns, state, reason)
         self.first_hold_ns: int | None = None
         self.stopped_ns: int | None = None
@@ -206,8 +212,13 @@ class Supervisor:
                 why = (f"hold mode {x.autopilot_mode} engaged after failsafe" if self._hold_requested
                        else f"mode changed to {x.autopilot_mode} by the pilot or a ground station")
                 self._go(t, SupervisorState.STOPPED, why + ": stopped commanding, not taking control back", events)
-            elif self._was_in_command and x.armed is False:
+            elif self._was_in_command and x.armed is False and (self._armed_seen or not c.allow_arm):
                 self._go(t, SupervisorState.STOPPED, "vehicle disarmed: stopped commanding", events)
+            elif self._t_arm_req is not None and not self._armed_seen and t - self._t_arm_req > c.arm_timeout_s * 1e9:
+                self._go(t, SupervisorState.STOPPED, f"arming refused: not armed {c.arm_timeout_s:g} s after asking",
+                         events)
+        if in_command and x.armed is True:
+            self._armed_seen = True
 
         fault = self._sensor_fault(x)
         if self.state == SupervisorState.WAITING:
@@ -240,6 +251,10 @@ class Supervisor:
                 elif self._t_engage_req is not None and t - self._t_engage_req > c.engage_timeout_s * 1e9:
                     self._go(t, SupervisorState.STOPPED, f"{ENGAGE_MODE[kind]} refused: not in it "
                              f"{c.engage_timeout_s:g} s after asking (mode {x.autopilot_mode})", events)
+                elif x.armed is not True and not c.allow_arm:
+                    # taking a disarmed vehicle into OFFBOARD/GUIDED would only end in "disarmed: stopped"
+                    self._go(t, SupervisorState.ENGAGING, f"vehicle disarmed: waiting for the pilot to arm before "
+                             f"asking for {ENGAGE_MODE[kind]}", events)
                 elif not fault and (self._t_mode_req is None or t - self._t_mode_req >= c.engage_retry_s * 1e9):
                     # sensors and navigation are good: ask (and ask again every engage_retry_s)
                     request_mode = ENGAGE_MODE[kind]
@@ -261,6 +276,7 @@ class Supervisor:
         ):
             request_arm = True
             self._arm_requested = True
+            self._t_arm_req = t
             events.append("requesting arm (allow_arm set)")
 
         if request_mode is not None:
@@ -270,7 +286,9 @@ class Supervisor:
 
         zero = np.zeros(3)
         if self.state == SupervisorState.ACTIVE:
-            if x.setpoint_enu_mps is None:
+            if x.armed is not True:  # never a velocity to a vehicle that is not armed (allow_arm: until it is)
+                action, vel, yr, why = Action.HOLD, zero, 0.0, "vehicle not armed: hold"
+            elif x.setpoint_enu_mps is None:
                 action, vel, yr, why = Action.HOLD, zero, 0.0, "no guidance setpoint: hold"
             else:
                 action, vel, yr, why = Action.COMMAND, np.asarray(x.setpoint_enu_mps, float), float(x.yaw_rate_radps), self.reason

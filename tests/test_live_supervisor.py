@@ -220,3 +220,39 @@ def test_bad_input():
         sup.step(w.inputs())
     with pytest.raises(ValueError, match="hold_before_mode_s must be shorter than heartbeat_timeout_s"):
         SupervisorConfig(hold_before_mode_s=3.0)
+
+
+def test_allow_arm_holds_until_the_arm_shows_then_commands():
+    # before: the tick after the arm request saw "disarmed" and stopped for good (the vehicle armed in GUIDED with
+    # nothing commanding it), and the request tick sent a 1 m/s setpoint to the disarmed vehicle
+    w = World(armed=False)
+    sup = Supervisor(SupervisorConfig(allow_arm=True))
+    ds = w.run(sup, 2.0)
+    assert sup.state == SupervisorState.ACTIVE and sum(d.request_arm for d in ds) == 1
+    assert all(d.action != Action.COMMAND for d in ds)  # nothing but zero velocity while disarmed
+    assert all(not d.velocity_enu_mps.any() for d in ds)
+    w.armed = True  # the arm shows in the heartbeat
+    ds = w.run(sup, 0.5)
+    assert sup.state == SupervisorState.ACTIVE and ds[-1].action == Action.COMMAND
+    np.testing.assert_array_equal(ds[-1].velocity_enu_mps, V)
+    w.armed = False  # a disarm after having been armed stops, as before
+    assert sup.step(w.inputs()).action == Action.NONE and "disarmed" in sup.reason
+
+
+def test_allow_arm_stops_when_the_arm_never_shows():
+    w = World(armed=False)
+    sup = Supervisor(SupervisorConfig(allow_arm=True, arm_timeout_s=2.0))
+    ds = w.run(sup, 6.0)
+    assert sup.state == SupervisorState.STOPPED and "arming refused" in sup.reason
+    assert sum(d.request_arm for d in ds) == 1 and all(d.action != Action.COMMAND for d in ds)
+
+
+def test_a_disarmed_vehicle_is_not_taken_into_guided_without_allow_arm():
+    w = World(armed=False)
+    sup = Supervisor()
+    ds = w.run(sup, 3.0)
+    assert w.requests == [] and sup.state == SupervisorState.ENGAGING and "waiting for the pilot to arm" in sup.reason
+    assert all(d.action != Action.COMMAND for d in ds) and not any(d.request_arm for d in ds)
+    w.armed = True  # the pilot arms: now GUIDED is asked for and granted
+    w.run(sup, 1.0)
+    assert [m for _, m in w.requests] == ["GUIDED"] and sup.state == SupervisorState.ACTIVE
