@@ -29,7 +29,10 @@ def validation_text(err: ValidationError) -> str:
 
     def msg(e) -> str:
         # StrictConfig's finiteness rule; pydantic says "Input should be a finite number"
-        return f"must be finite, got {e['input']!r}" if e["type"] == "finite_number" else e["msg"]
+        if e["type"] == "finite_number":
+            return f"must be finite, got {e['input']!r}"
+        m = e["msg"]  # a validator's own words, without pydantic's "Value error, " in front
+        return m.removeprefix("Value error, ") if e["type"] == "value_error" else m
 
     return "; ".join(f"{'.'.join(str(x) for x in e['loc']) or '(root)'}: {msg(e)}" for e in err.errors())
 

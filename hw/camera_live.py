@@ -13,7 +13,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from hw.config_base import StrictConfig
 from hw.errors import ReaderError
@@ -35,6 +35,16 @@ class CameraLiveConfig(StrictConfig):
     rate_hz: float = Field(5.0, gt=0.0, le=120.0, description="frames handed over per second (at most)")
     camera_id: str = "cam0"
     max_queue: int = Field(4, ge=1)
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, v):
+        # OpenCV's VideoCapture(-1) (any camera) crashes the process (SIGSEGV) where no camera is found
+        if isinstance(v, int) and v < 0:
+            raise ValueError(f"camera index must be 0 or more (got {v}); or a device path such as /dev/video0")
+        if isinstance(v, str) and not v.strip():
+            raise ValueError("camera device path is empty")
+        return v
 
 
 class CameraCapture:

@@ -59,7 +59,7 @@ def test_live_config_is_a_section_of_the_root_config(tmp_path):
                                           r"live.pipeline.perception \(or set guidance.policy none\)"):
         load_config(tmp_path / "combo.yaml")
     (tmp_path / "nolidar.yaml").write_text("live:\n  lidar: null\n")
-    with pytest.raises(ConfigError, match="live: Value error, live mode needs both lidar and vn200"):
+    with pytest.raises(ConfigError, match="live: live mode needs both lidar and vn200"):
         load_config(tmp_path / "nolidar.yaml")
     (tmp_path / "arm.yaml").write_text("live:\n  supervisor:\n    allow_arm: true\n")
     with pytest.raises(ConfigError, match="supervisor.allow_arm and mavlink.allow_arm must agree"):

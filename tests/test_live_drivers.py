@@ -385,3 +385,14 @@ def test_the_live_benchmark_camera_video(tmp_path):
     cap.release()
     assert len(frames) == 10 and frames[0].shape == (720, 1280, 3)
     assert float(frames[0].std()) > 20.0
+
+
+def test_a_negative_camera_index_is_refused_before_opencv_sees_it():
+    # OpenCV's VideoCapture(-1) ("any camera") segfaulted `saa live` where no camera is found
+    from hw.camera_live import CameraLiveConfig
+
+    with pytest.raises(ValueError, match=r"camera index must be 0 or more \(got -1\)"):
+        CameraLiveConfig(device=-1)
+    with pytest.raises(ValueError, match="camera device path is empty"):
+        CameraLiveConfig(device=" ")
+    assert CameraLiveConfig(device=0).device == 0 and CameraLiveConfig(device="/dev/video2").device == "/dev/video2"
