@@ -545,7 +545,7 @@ def test_configs_refuse_non_finite_floats(tmp_path, monkeypatch, capsys):
         "invalid configuration: tracker.q_jerk: must be finite, got nan"
     )
 
-    # every config model of the project derives from the one strict base (MavlinkConfig's module is not ours here)
+    # every config model of the project derives from the one strict base
     def subclasses(c):
         for s in c.__subclasses__():
             yield s
@@ -554,7 +554,7 @@ def test_configs_refuse_non_finite_floats(tmp_path, monkeypatch, capsys):
     ours = ("hw", "saa_nav", "saa_perception", "saa_guidance", "eval")
     models = [m for m in subclasses(BaseModel) if m.__module__.split(".")[0] in ours]
     loose = sorted(m.__name__ for m in models if not issubclass(m, StrictConfig))
-    assert loose == ["MavlinkConfig"], loose
+    assert loose == [], loose
     # the one field where inf means something (no metric cap on the gate) keeps it; NaN still fails
     assert TrackerConfig(max_innovation_m=math.inf).max_innovation_m == math.inf
     with pytest.raises(ValidationError):
