@@ -59,6 +59,27 @@ def main() -> None:
     """Entry point: run the app, turning library errors into one clear line and exit code 1."""
     try:
         app()  # standalone mode: usage errors, --help and exit codes are handled by typer itself
-    except (SaaError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError) as exc:
-        typer.echo(f"saa: error: {exc}", err=True)
+    except SystemExit as exc:
+        if exc.code == 130:  # typer's answer to Ctrl-C, otherwise silent
+            typer.echo("saa: interrupted", err=True)
+        raise
+    except (SaaError, OSError) as exc:
+        # OSError: a path that is a file where a folder is needed, a full disk, a port in use
+        typer.echo(f"saa: error: {_os_error_text(exc) if isinstance(exc, OSError) else exc}", err=True)
         sys.exit(1)
+
+
+def _os_error_text(exc: OSError) -> str:
+    """An OSError as "path: what" (Python's "[Errno 17] File exists: 'x'" names neither the option nor the cause)."""
+    from pathlib import Path
+
+    if exc.filename is None or exc.strerror is None:
+        return str(exc)
+    path = Path(exc.filename)
+    if isinstance(exc, FileExistsError | NotADirectoryError) and path.exists() and not path.is_dir():
+        return f"{path}: is a file where a folder is needed"
+    if isinstance(exc, FileExistsError | NotADirectoryError):
+        parent = next((q for q in path.parents if q.exists()), None)
+        if parent is not None and not parent.is_dir():
+            return f"{path}: {parent} is a file where a folder is needed"
+    return f"{path}: {exc.strerror}" + (f" (and {exc.filename2})" if exc.filename2 else "")

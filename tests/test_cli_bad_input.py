@@ -586,3 +586,28 @@ def test_config_yaml_refuses_duplicate_keys_and_names_a_directory(tmp_path, monk
     )
     # merge keys may still be overridden, as YAML allows
     assert load_yaml("a: &b {x: 1, y: 2}\nc:\n  <<: *b\n  x: 3\n")["c"] == {"x": 3, "y": 2}
+
+
+def test_os_errors_and_ctrl_c_are_one_line(tmp_path, monkeypatch, capsys):
+    import eval.cli
+
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    # before: FileExistsError tracebacks
+    assert one_error(monkeypatch, capsys, "saa-eval", "--encounters", "1", "--workers", "1", "--out", afile) == (
+        f"saa: error: {afile}: is a file where a folder is needed"
+    )
+    assert eval.cli._os_error_text(FileExistsError(17, "File exists", str(afile / "x" / "y"))) == (
+        f"{afile / 'x' / 'y'}: {afile} is a file where a folder is needed"
+    )
+    assert eval.cli._os_error_text(OSError(28, "No space left on device", "/dev/full")) == (
+        "/dev/full: No space left on device"
+    )
+
+    def interrupted():
+        raise SystemExit(130)  # what typer turns a KeyboardInterrupt into
+
+    monkeypatch.setattr(eval.cli, "app", interrupted)
+    with pytest.raises(SystemExit) as exc:
+        eval.cli.main()
+    assert exc.value.code == 130 and capsys.readouterr().err == "saa: interrupted\n"
