@@ -67,7 +67,13 @@ class CameraCapture:
         import cv2
 
         c = self.config
-        cap = cv2.VideoCapture(c.device)
+        # OpenCV's own "[ WARN ...] can't open camera by index" lines would come before (and say less than) ours
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+        try:
+            cap = cv2.VideoCapture(c.device)
+        finally:
+            cv2.utils.logging.setLogLevel(level)
         if not cap.isOpened():
             raise CameraLiveError(f"cannot open camera {c.device!r} with OpenCV")
         if isinstance(c.device, int):

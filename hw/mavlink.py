@@ -554,6 +554,12 @@ class MavlinkConfig(StrictConfig):
         ok = ("udpin:", "udpout:", "udp:", "tcp:", "tcpin:", "/dev/", "COM")
         if not v.startswith(ok):
             raise ValueError(f"unsupported MAVLink url {v!r}: use udpin:/udpout:/tcp:/tcpin:HOST:PORT or a serial device")
+        if v.startswith(("udpin:", "udpout:", "udp:", "tcp:", "tcpin:")):
+            scheme, rest = v.split(":", 1)
+            host, sep, port = rest.rpartition(":")
+            if not sep or not port.isdigit() or not 1 <= int(port) <= 65535 or (
+                    not host and scheme in ("udpout", "tcp")):  # listening may leave the host out (all interfaces)
+                raise ValueError(f"MAVLink url {v!r}: expected HOST:PORT with a port in 1..65535")
         return v
 
     @field_validator("streams_hz")
@@ -628,6 +634,16 @@ class MavlinkLink:
         mavutil = _mavutil()
         c = self.config
         key = load_signing_key(c.signing_key_file) if c.signing_key_file is not None else None
+        scheme, _, rest = c.url.partition(":")
+        if scheme in ("udpout", "tcp"):
+            # a name that does not resolve otherwise shows only as "no autopilot heartbeat (no traffic at all)"
+            import socket
+
+            host = rest.rpartition(":")[0]
+            try:
+                socket.getaddrinfo(host, None)
+            except OSError as err:
+                raise MavlinkError(f"cannot open MAVLink link {c.url}: cannot resolve host {host!r} ({err})") from err
         try:
             conn = mavutil.mavlink_connection(
                 c.url, baud=c.baud, source_system=c.source_system, source_component=c.source_component,

@@ -251,12 +251,16 @@ class Supervisor:
                 elif self._t_engage_req is not None and t - self._t_engage_req > c.engage_timeout_s * 1e9:
                     self._go(t, SupervisorState.STOPPED, f"{ENGAGE_MODE[kind]} refused: not in it "
                              f"{c.engage_timeout_s:g} s after asking (mode {x.autopilot_mode})", events)
+                elif fault:  # within the start-up grace: say what is awaited, not "asking"
+                    self._go(t, SupervisorState.ENGAGING, f"waiting for the sensors before asking for "
+                             f"{ENGAGE_MODE[kind]}: {fault}", events)
                 elif x.armed is not True and not c.allow_arm:
                     # taking a disarmed vehicle into OFFBOARD/GUIDED would only end in "disarmed: stopped"
                     self._go(t, SupervisorState.ENGAGING, f"vehicle disarmed: waiting for the pilot to arm before "
                              f"asking for {ENGAGE_MODE[kind]}", events)
                 elif not fault and (self._t_mode_req is None or t - self._t_mode_req >= c.engage_retry_s * 1e9):
                     # sensors and navigation are good: ask (and ask again every engage_retry_s)
+                    self._go(t, SupervisorState.ENGAGING, f"asking for {ENGAGE_MODE[kind]}", events)
                     request_mode = ENGAGE_MODE[kind]
                     if self._t_engage_req is None:
                         self._t_engage_req = t

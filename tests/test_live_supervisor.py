@@ -256,3 +256,15 @@ def test_a_disarmed_vehicle_is_not_taken_into_guided_without_allow_arm():
     w.armed = True  # the pilot arms: now GUIDED is asked for and granted
     w.run(sup, 1.0)
     assert [m for _, m in w.requests] == ["GUIDED"] and sup.state == SupervisorState.ACTIVE
+
+
+def test_engaging_says_what_it_waits_for():
+    w = World()
+    w.sensors_on["lidar"] = False
+    w.lidar = None
+    sup = Supervisor()
+    w.run(sup, 1.0)  # within the start-up grace: not asking, and saying why
+    assert w.requests == [] and sup.reason == "waiting for the sensors before asking for GUIDED: LIDAR never seen"
+    w.sensors_on["lidar"] = True
+    w.run(sup, 0.1)
+    assert [m for _, m in w.requests] == ["GUIDED"]

@@ -419,3 +419,15 @@ def test_signing(port, tmp_path):
         with pytest.raises(MavlinkError, match="no autopilot heartbeat"):
             link.wait_autopilot(1.5)
         assert link.rejected_signatures >= 1
+
+
+def test_mavlink_urls_are_checked_before_the_link_is_used():
+    from hw.mavlink import MavlinkConfig, MavlinkError, MavlinkLink
+
+    for bad in ("udpin:127.0.0.1:99999", "udp:1.2.3.4:x", "udpout::14550", "udpin:14540"):
+        with pytest.raises(ValueError, match="expected HOST:PORT with a port in 1..65535"):
+            MavlinkConfig(url=bad)
+    assert MavlinkConfig(url="udpin::14540").url == "udpin::14540"  # listening on every interface
+    # before: 10 s later "no autopilot heartbeat (no traffic at all)", the name never mentioned
+    with pytest.raises(MavlinkError, match=r"cannot resolve host 'nosuchhost.invalid'"):
+        MavlinkLink(MavlinkConfig(url="udpout:nosuchhost.invalid:14550")).open()
