@@ -34,7 +34,7 @@ from pydantic import Field, field_validator
 
 from hw.config_base import StrictConfig
 from hw.errors import ConfigError, ReaderError, SaaError
-from hw.recording import SkipCounter
+from hw.recording import SkipCounter, with_next
 
 __all__ = [
     "ARDUCOPTER_MODES",
@@ -455,21 +455,9 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
         return nxt[0].t_ns - t <= gap_ns + (nxt[-1].t_ns - nxt[0].t_ns)
 
     try:
-        window: list[TlogMessage] = []
         last: int | None = None
         n = 0  # messages decided so far
-        source = messages()
-        done = False
-        while True:
-            while not done and len(window) < TLOG_STAMP_VOTES + 1:
-                nxt = next(source, None)
-                if nxt is None:
-                    done = True
-                else:
-                    window.append(nxt)
-            if not window:
-                break
-            m, after = window[0], window[1:]
+        for m, after in with_next(messages(), TLOG_STAMP_VOTES):
             n += 1
             t = m.t_ns
             in_order = 2 * sum(a.t_ns >= t for a in after) >= len(after)  # most of the next ones are not before it
@@ -489,7 +477,6 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
                 yield m
             else:
                 skipped.skip("tlog", "logger stamps out of sequence")
-            window.pop(0)
     finally:
         conn.close()
     if not present:

@@ -21,7 +21,7 @@ from hw.errors import ReaderError
 from hw.records import CameraFrame, GnssFix, ImuSample, LidarScan, PoseStamped, Record
 
 __all__ = ["Recording", "SkipCounter", "StreamInfo", "drop_stamp_glitches", "merge_in_time", "open_recording",
-           "record_kind"]
+           "record_kind", "with_next"]
 
 KINDS = ("lidar", "imu", "gnss", "camera", "truth")
 T = TypeVar("T")
@@ -100,6 +100,23 @@ class Recording(abc.ABC):
         self.close()
 
 
+def with_next(items: Iterable[T], n: int) -> Iterator[tuple[T, list[T]]]:
+    """Each item with (up to) the ``n`` that follow it, reading at most ``n`` ahead (for neighbour votes)."""
+    window: list[T] = []
+    source = iter(items)
+    done = False
+    while True:
+        while not done and len(window) < n + 1:
+            try:
+                window.append(next(source))
+            except StopIteration:
+                done = True
+        if not window:
+            return
+        yield window[0], window[1:]
+        window.pop(0)
+
+
 STAMP_GLITCH_GAP_NS = 1_000_000_000  # a step ahead longer than this must be confirmed by the next items
 STAMP_GLITCH_END_GAP_NS = 600_000_000_000  # the first and last items: a step of more than this from the rest
 STAMP_GLITCH_VOTES = 4  # items after each one that vote on its stamp
@@ -127,20 +144,9 @@ def drop_stamp_glitches(
     the next ones are more than ``gap_ns`` before it, or more than ``end_gap_ns`` after it; the last one when it is
     more than ``end_gap_ns`` after the one before, or more than ``gap_ns`` before it.
     """
-    window: list[tuple[int, T]] = []
     last: int | None = None
-    source = iter(items)
-    done = False
-    while True:
-        while not done and len(window) < votes + 1:
-            nxt = next(source, None)
-            if nxt is None:
-                done = True
-            else:
-                window.append((int(stamp_of(nxt)), nxt))
-        if not window:
-            return
-        (t, item), after = window[0], [a for a, _ in window[1:]]
+    for (t, item), nxt in with_next(((int(stamp_of(it)), it) for it in items), votes):
+        after = [a for a, _ in nxt]
         if last is None:
             glitch = bool(after) and (2 * sum(a < t - gap_ns for a in after) > len(after)
                                       or 2 * sum(a > t + end_gap_ns for a in after) > len(after))
@@ -155,7 +161,6 @@ def drop_stamp_glitches(
         else:
             last = t
             yield item
-        window.pop(0)
 
 
 def _ordered(name: str, records: Iterable[Record], skipped: SkipCounter, window_ns: int) -> Iterator[Record]:
