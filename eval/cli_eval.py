@@ -52,6 +52,22 @@ def expand_recordings(paths: list[Path]) -> list[Path]:
     return out
 
 
+def batch_folder_names(paths: list[Path]) -> list[str]:
+    """One output subfolder name per recording of a batch: its stem, and ``stem-2``, ``stem-3`` ... for later
+    recordings of the same stem (``a/f`` and ``b/f``, ``x.bag`` and ``x.mcap``), so that no result overwrites
+    another's."""
+    used: set[str] = set()
+    names = []
+    for p in paths:
+        name, k = p.stem, 1
+        while name in used:
+            k += 1
+            name = f"{p.stem}-{k}"
+        used.add(name)
+        names.append(name)
+    return names
+
+
 def _one(path: str, out_dir: str, config_path: str | None, opts_dict: dict) -> dict:
     """Evaluate one recording (a top-level function so that process pools and Ray can run it)."""
     from eval.config import load_config
@@ -87,6 +103,8 @@ def summary_table(results: list[dict]):
         t.add_column(label, justify="right")
     for r in results:
         name = Path(r.get("recording", "?")).name
+        if r.get("out_dir", Path(name).stem) != Path(name).stem:
+            name += f" ({r['out_dir']}/)"  # two recordings of the same name: tell their rows apart
         if "error" in r:
             t.add_row(name, "[red]error[/red]", "", r["error"][:60], *[""] * (len(SUMMARY_KEYS) - 1))
             continue
@@ -141,8 +159,14 @@ def eval_traj(
     if len(paths) == 1:
         results = [_one_with_progress(paths[0], out, cfg_s, opts)]
     else:
-        jobs = [(str(p), str(out / p.stem), cfg_s, opts) for p in paths]
+        names = batch_folder_names(paths)
+        for p, name in zip(paths, names, strict=True):
+            if name != p.stem:
+                console.print(f"{p}: results in {out / name} (another recording of this batch is also named {p.stem})")
+        jobs = [(str(p), str(out / name), cfg_s, opts) for p, name in zip(paths, names, strict=True)]
         results = _run_batch(jobs, workers or os.cpu_count() or 1, ray)
+        for r, name in zip(results, names, strict=True):
+            r["out_dir"] = name  # summary.json maps every recording to its subfolder
         (out).mkdir(parents=True, exist_ok=True)
         (out / "summary.json").write_text(dumps_json(results, default=str) + "\n")
     console.print(summary_table(results))

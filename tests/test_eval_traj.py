@@ -206,6 +206,24 @@ def test_batch_over_a_folder_in_parallel(tmp_path, sim_bag):
     assert (tmp_path / "ev" / "a" / "report.md").exists() and (tmp_path / "ev" / "b" / "report.md").exists()
 
 
+def test_batch_recordings_of_the_same_name_get_their_own_folders(tmp_path):
+    # before: both wrote ev/g/, the second over the first (report.md said b/g.bag, a/g.bag's results were gone)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    bag_a, tum = _gnss_bag(tmp_path / "a" / "g.bag", seed=1)
+    bag_b, _ = _gnss_bag(tmp_path / "b" / "g.bag", seed=2)
+    out = tmp_path / "ev"
+    r = saa("eval-traj", bag_a, bag_b, "--out", out, "--estimate", tum, "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    assert f"{bag_b}: results in {out / 'g-2'}" in " ".join(r.stdout.split())
+    summary = json.loads((out / "summary.json").read_text())
+    assert [(s["recording"], s["out_dir"]) for s in summary] == [(str(bag_a), "g"), (str(bag_b), "g-2")]
+    for s in summary:
+        m = json.loads((out / s["out_dir"] / "metrics.json").read_text())
+        assert m["recording"] == s["recording"] and m["estimate"]["ate_rmse_m"] == s["estimate"]["ate_rmse_m"]
+    assert summary[0]["estimate"]["ate_rmse_m"] != summary[1]["estimate"]["ate_rmse_m"]  # two different results
+
+
 def test_batch_on_ray_local(tmp_path):
     pytest.importorskip("ray")
     folder = tmp_path / "recs"
