@@ -425,12 +425,24 @@ def evaluate_estimate(
 
     cfg = config if config is not None else SaaConfig()
     run = RunResult(recording=str(path))
-    with open_recording(path, kinds=["gnss"]) as rec:
-        run.gnss = [r for r in rec if isinstance(r, GnssFix)]
-        skipped = rec.skipped.summary()
+    if Path(estimate).is_dir():
+        raise EvalError(f"estimate {estimate}: is a directory; expected a TUM file or a pose/odometry topic of {path}")
     if Path(estimate).suffix == ".tum" or Path(estimate).is_file():
         run.estimates["estimate"] = _read_estimate_tum(estimate, read_tum)
     else:
+        with open_recording(path, topics=[estimate]) as rec:
+            streams = rec.streams()
+        # Not every reader selects by topic (a KITTI folder yields its ground truth whatever is asked for): the
+        # estimate must be a pose stream of that name, and the only one read, or it is not the one asked for.
+        names = [s.name for s in streams if s.kind == "truth"]
+        if estimate not in names:
+            listing = ", ".join(f"{s.name} ({s.kind})" for s in streams) or "none"
+            raise EvalError(
+                f"{path}: estimate {estimate!r} is neither a TUM file nor a pose/odometry topic of this recording "
+                f"(streams: {listing})"
+            )
+        if len(names) > 1:
+            raise EvalError(f"{path}: cannot read the pose stream {estimate!r} alone from this recording")
         with open_recording(path, topics=[estimate], kinds=["truth"]) as rec:
             poses = [r for r in rec if isinstance(r, PoseStamped)]
         if len(poses) < 2:
@@ -438,6 +450,9 @@ def evaluate_estimate(
         run.estimates["estimate"] = Trajectory.from_poses(
             np.array([p.t_ns for p in poses]), np.stack([p.T_world_body for p in poses]), name="estimate"
         )
+    with open_recording(path, kinds=["gnss"]) as rec:
+        run.gnss = [r for r in rec if isinstance(r, GnssFix)]
+        skipped = rec.skipped.summary()
     run.skipped = skipped
     run.counts = {"gnss": len(run.gnss), "estimate": len(run.estimates["estimate"])}
     metrics, arrays = evaluate_run(run, EvalOptions(**{**opts.__dict__, "truth": "gps"}))

@@ -446,6 +446,28 @@ def test_eval_traj_external_estimate_with_bad_poses(shared_data, tmp_path, monke
     )
 
 
+def test_eval_traj_estimate_that_is_no_file_and_no_topic_of_the_recording(shared_data, tmp_path, monkeypatch, capsys):
+    kitti = shared_data / "kitti00"
+    if not (kitti / "KITTI_00_gt_poses_evo.txt").is_file():
+        pytest.skip("shared data: kitti00 not present")
+    out = tmp_path / "o"
+    # before: exit 0 and ATE 0.637 m: the KITTI reader ignores the topic, so its ground truth was the "estimate"
+    line = one_error(monkeypatch, capsys, "eval-traj", kitti, "--out", out, "--estimate", "/no/such/topic")
+    assert line.startswith(f"saa: error: {kitti}: estimate '/no/such/topic' is neither a TUM file nor a "
+                           "pose/odometry topic of this recording (streams: ")
+    assert "KITTI_00_gt_poses_evo.txt (truth)" in line
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    assert one_error(monkeypatch, capsys, "eval-traj", kitti, "--out", out, "--estimate", folder) == (
+        f"saa: error: estimate {folder}: is a directory; expected a TUM file or a pose/odometry topic of {kitti}"
+    )
+    bag = shared_data / "ros_bags" / "husky_imu_gps.bag"
+    if bag.is_file():  # a topic of the bag that holds no poses
+        line = one_error(monkeypatch, capsys, "eval-traj", bag, "--out", out, "--estimate", "/imu/data")
+        assert line.endswith("neither a TUM file nor a pose/odometry topic of this recording (streams: /imu/data (imu))")
+    assert not out.exists()
+
+
 def test_pcd_header_is_checked_against_itself(tmp_path):
     import warnings
 
