@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import typer
@@ -15,6 +16,10 @@ SUMMARY_KEYS = [
 ]
 
 
+# --align-first beyond this (11.6 days, longer than any recording this evaluates) is a typo or inf, not a duration
+MAX_ALIGN_FIRST_S = 1e6
+
+
 def _parse_lever_arm(text: str | None):
     from hw.errors import ConfigError
 
@@ -26,6 +31,8 @@ def _parse_lever_arm(text: str | None):
         raise ConfigError(f"--lever-arm: expected X,Y,Z in metres, got {text!r}") from err
     if len(vals) != 3:
         raise ConfigError(f"--lever-arm: expected 3 values X,Y,Z, got {len(vals)}")
+    if not all(math.isfinite(v) for v in vals):
+        raise ConfigError(f"--lever-arm: every value must be finite, got {text!r}")
     return vals
 
 
@@ -141,6 +148,9 @@ def eval_traj(
         raise ConfigError(f"--align: expected se3 or 4dof, got {alignment!r}")
     if align_first is not None and not align_first > 0:
         raise ConfigError(f"--align-first: expected a duration > 0 s, got {align_first}")
+    if align_first is not None and not align_first <= MAX_ALIGN_FIRST_S:
+        raise ConfigError(f"--align-first: expected at most {MAX_ALIGN_FIRST_S:.0f} s (a recording's length), "
+                          f"got {align_first}")
     if workers < 0:
         raise ConfigError(f"--workers: expected 0 (one per core) or a positive count, got {workers}")
     try:

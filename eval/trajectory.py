@@ -164,7 +164,12 @@ def align(est: Trajectory, ref: Trajectory, kind: str = "se3", first_s: float | 
     """Align matched trajectories (same length), optionally on the first ``first_s`` seconds only."""
     n = len(est)
     if first_s is not None:
-        n = int(np.searchsorted(est.t_ns, est.t_ns[0] + int(first_s * 1e9), side="right"))
+        if not (np.isfinite(first_s) and first_s > 0):
+            raise EvalError(f"align on the first N s: expected a finite duration > 0 s, got {first_s}")
+        # a duration longer than the trajectory covers all of it (and beyond int64 nanoseconds cannot be converted)
+        span_ns = int(est.t_ns[-1] - est.t_ns[0]) if n else 0
+        first_ns = span_ns if first_s * 1e9 >= span_ns else int(first_s * 1e9)
+        n = int(np.searchsorted(est.t_ns, est.t_ns[0] + first_ns, side="right")) if n else 0
     fn = {"se3": align_se3, "4dof": align_4dof}.get(kind)
     if fn is None:
         raise EvalError(f"unknown alignment {kind!r}; use se3 or 4dof")

@@ -298,6 +298,16 @@ def test_eval_traj_options_checked_before_work(tmp_path, monkeypatch, capsys):
     assert one_error(monkeypatch, capsys, "eval-traj", rec, "--out", out, "--workers", "-2") == (
         "saa: error: --workers: expected 0 (one per core) or a positive count, got -2"
     )
+    # before: an OverflowError traceback in trajectory.align after the whole run (inf, 1e308)
+    for v in ("inf", "1e308"):
+        assert one_error(monkeypatch, capsys, "eval-traj", rec, "--out", out, f"--align-first={v}") == (
+            f"saa: error: --align-first: expected at most 1000000 s (a recording's length), got {float(v)}"
+        )
+    # before: accepted; after the run "degenerate SE(3) alignment" or "trajectory 'gnss': non-finite positions"
+    for v in ("nan,0,0", "0,inf,0"):
+        assert one_error(monkeypatch, capsys, "eval-traj", rec, "--out", out, "--lever-arm", v) == (
+            f"saa: error: --lever-arm: every value must be finite, got '{v}'"
+        )
     bad = tmp_path / "c.yaml"
     bad.write_text("nav: [\n")
     line = one_error(monkeypatch, capsys, "eval-traj", rec, "--out", out, "--config", bad)

@@ -76,6 +76,20 @@ def test_too_short_to_align_is_a_clear_error():
         align_se3(ref.positions_xyz, ref.positions_xyz)
 
 
+def test_align_on_the_first_seconds_checks_the_duration():
+    ref = _truth()
+    est = _estimate(ref)
+    whole = align(est, ref, "se3")
+    assert align(est, ref, "se3", 10.0).n_used == 101  # t0 .. t0 + 10 s inclusive, at 10 Hz
+    # before: OverflowError (1e308 s, inf do not fit in int64 nanoseconds); longer than the path means all of it
+    for first_s in (60.0, 1e12, 1e308):
+        al = align(est, ref, "se3", first_s)
+        assert al.n_used == len(est) and np.array_equal(al.R, whole.R)
+    for bad in (float("inf"), float("nan"), 0.0, -1.0):
+        with pytest.raises(EvalError, match="expected a finite duration > 0 s"):
+            align(est, ref, "se3", bad)
+
+
 def test_association_interpolates_and_reports_gaps():
     ref = _truth()
     keep = np.r_[0:200, 230:600]  # a 3.1 s gap in the reference
