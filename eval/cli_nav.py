@@ -14,19 +14,27 @@ from eval.cli_bench import bench_app
 
 
 def _load_nav_config(config: Path | None):
-    """NavConfig from an optional YAML file (defaults: the thesis rig)."""
-    from eval.config_files import load_model_yaml
+    """NavConfig from an optional YAML file (defaults: the thesis rig): the root configuration that drives every
+    command (``saa config show``; its nav section with the top-level rig), or a nav section alone. Errors are one line
+    naming the file and the fields."""
+    from eval.config import SaaConfig, config_from_mapping
+    from eval.config_files import read_yaml_mapping, validate_model
     from saa_nav import NavConfig
 
-    return load_model_yaml(NavConfig, config, "nav config")
+    if config is None:
+        return NavConfig()
+    data = read_yaml_mapping(config, "config")
+    if set(data) & (set(SaaConfig.model_fields) - set(NavConfig.model_fields)):  # nav, perception, ..., live
+        return config_from_mapping(data, str(config)).nav
+    return validate_model(NavConfig, data, f"{config}: invalid nav config")
 
 
-def _nav_config(config: Path | None, rec):
-    """NavConfig from an optional YAML file, with the recording's own LIDAR mounting when it carries one (KITTI's
-    calibration, a simulated bag's ``/saa/rig``), exactly as ``saa eval-traj`` does."""
+def _nav_config(nav_cfg, rec):
+    """The NavConfig with the recording's own LIDAR mounting when it carries one (KITTI's calibration, a simulated
+    bag's ``/saa/rig``), exactly as ``saa eval-traj`` does."""
     from eval.eval_traj import _nav_config_for
 
-    return _nav_config_for(rec, _load_nav_config(config))
+    return _nav_config_for(rec, nav_cfg)
 
 
 def _write_tum(path: Path, states) -> None:
@@ -70,7 +78,7 @@ def localize(
     recording: Path = typer.Argument(..., help="A bag, ROS 2 bag folder, KITTI folder or other recording."),
     out: Path = typer.Option(..., "--out", help="TUM file of the per-scan states."),
     mode: str = typer.Option("fused", "--mode", help="fused or lidar_only."),
-    config: Path = typer.Option(None, "--config", help="NavConfig YAML."),
+    config: Path = typer.Option(None, "--config", help="Config YAML: the root configuration or its nav section alone."),
     imu_out: Path = typer.Option(None, "--imu-out", help="TUM file of the IMU-rate states (fused mode)."),
 ) -> None:
     """Localize a recording without GNSS and write the trajectory as TUM."""
@@ -89,10 +97,11 @@ def localize(
     if mode not in MODES:
         raise ConfigError(f"--mode: expected one of {', '.join(MODES)}, got {mode!r}")
     console = Console()
+    nav_cfg = _load_nav_config(config)  # a bad file is reported before the recording is opened
     with open_recording(recording) as rec:
         require_streams(rec, recording, ("lidar",) if mode == "lidar_only" else ("lidar", "imu"),
                         f"the {mode} localizer")
-        cfg = _nav_config(config, rec)
+        cfg = _nav_config(nav_cfg, rec)
         loc = Localizer(cfg, mode=mode)
         by_kind: dict[str, list] = {"scan": [], "imu": [], "keyframe": []}
         t0 = time.perf_counter()
@@ -125,7 +134,7 @@ def _rss_mb() -> float:
 
 def bench_nav(
     recording: Path = typer.Argument(..., help="Recording with LIDAR and IMU (e.g. a `saa sim flight` bag)."),
-    config: Path = typer.Option(None, "--config", help="NavConfig YAML."),
+    config: Path = typer.Option(None, "--config", help="Config YAML: the root configuration or its nav section alone."),
     max_scans: int = typer.Option(0, "--max-scans", help="Stop the comparison after this many scans (0 = all)."),
     memory_minutes: float = typer.Option(
         30.0, "--memory-minutes", help="Length of the simulated flight of the memory run (0 = skip it)."
@@ -151,9 +160,10 @@ def bench_nav(
     from saa_nav import Localizer
 
     console = Console()
+    nav_cfg = _load_nav_config(config)
     with open_recording(recording) as rec:
         require_streams(rec, recording, ("lidar", "imu"), "bench nav")
-        cfg = _nav_config(config, rec)
+        cfg = _nav_config(nav_cfg, rec)
         locs = {"fused": Localizer(cfg, "fused"), "kiss_icp_only": Localizer(cfg, "lidar_only")}
         lat = {k: [] for k in locs}
         total = {k: 0.0 for k in locs}

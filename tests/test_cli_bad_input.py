@@ -332,6 +332,37 @@ def test_localize_without_the_streams_it_needs_writes_nothing(shared_data, tmp_p
     assert not out.exists()
 
 
+def test_localize_config_is_the_root_file_or_its_nav_section(tmp_path, monkeypatch, capsys):
+    from eval.cli_nav import _load_nav_config
+    from eval.config import load_config
+
+    # before: the root file ``saa config show`` prints was refused ("nav: Extra inputs are not permitted")
+    root = tmp_path / "root.yaml"
+    root.write_text("rig:\n  gravity_mps2: 9.81\nnav:\n  kiss:\n    voxel_size_m: 0.7\nguidance:\n  policy: none\n")
+    nav = _load_nav_config(root)
+    assert nav == load_config(root).nav and nav.kiss.voxel_size_m == 0.7 and nav.rig.gravity_mps2 == 9.81
+    section = tmp_path / "section.yaml"  # saa config show --section nav
+    section.write_text("nav:\n  kiss:\n    voxel_size_m: 0.7\n")
+    assert _load_nav_config(section).kiss.voxel_size_m == 0.7
+    bare = tmp_path / "bare.yaml"  # a nav section alone, as before
+    bare.write_text("kiss:\n  voxel_size_m: 0.7\n")
+    assert _load_nav_config(bare).kiss.voxel_size_m == 0.7
+
+    rec = tmp_path / "never-opened.bag"  # the file is checked before the recording is opened
+    for content, message in [
+        ("a: [1, 2\n", "not valid YAML at line 2, column 1: expected ',' or ']'"),
+        ("- 1\n- 2\n", "expected a mapping of config fields at the top level, got a list"),
+        ("kiss:\n  voxel_size_m: -1\n", "invalid nav config: kiss.voxel_size_m: Input should be greater than 0"),
+        ("nav:\n  kiss:\n    voxel_size_m: -1\n",
+         "invalid configuration: nav.kiss.voxel_size_m: Input should be greater than 0"),
+    ]:
+        cfg = tmp_path / "c.yaml"
+        cfg.write_text(content)
+        line = one_error(monkeypatch, capsys, "localize", rec, "--out", tmp_path / "o.tum", "--config", cfg)
+        assert line.startswith(f"saa: error: {cfg}: {message}"), line
+    assert not (tmp_path / "o.tum").exists()
+
+
 # ---------------------------------------------------------------------------------------------- perception
 def test_project_lidar_and_calib_options(tmp_path, monkeypatch, capsys):
     f = tmp_path / "x"
