@@ -141,6 +141,7 @@ def eval_traj(
     from eval.config import load_config
     from eval.config_files import one_line
     from eval.jsonio import dumps_json
+    from eval.outputs import check_output_dir, writing
     from hw.errors import ConfigError
 
     console = Console()
@@ -153,6 +154,7 @@ def eval_traj(
                           f"got {align_first}")
     if workers < 0:
         raise ConfigError(f"--workers: expected 0 (one per core) or a positive count, got {workers}")
+    check_output_dir(out, "--out")  # before the run, not after it
     try:
         load_config(config)  # validate before any work starts
     except ConfigError as err:  # YAML parser messages span lines: the CLI prints one
@@ -177,8 +179,9 @@ def eval_traj(
         results = _run_batch(jobs, workers or os.cpu_count() or 1, ray)
         for r, name in zip(results, names, strict=True):
             r["out_dir"] = name  # summary.json maps every recording to its subfolder
-        (out).mkdir(parents=True, exist_ok=True)
-        (out / "summary.json").write_text(dumps_json(results, default=str) + "\n")
+        with writing("--out", out):
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "summary.json").write_text(dumps_json(results, default=str) + "\n")
     console.print(summary_table(results))
     errors = [r for r in results if "error" in r]
     for r in errors:

@@ -37,16 +37,19 @@ def _nav_config(nav_cfg, rec):
     return _nav_config_for(rec, nav_cfg)
 
 
-def _write_tum(path: Path, states) -> None:
+def _write_tum(path: Path, states, option: str = "--out") -> None:
     """TUM trajectory: ``t_s x y z qx qy qz qw`` per line (t in seconds of the recording clock)."""
     from scipy.spatial.transform import Rotation
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as fh:
-        for s in states:
-            q = Rotation.from_matrix(s.T_world_body[:3, :3]).as_quat()  # x, y, z, w
-            x, y, z = s.T_world_body[:3, 3]
-            fh.write(f"{s.t_ns * 1e-9:.9f} {x:.6f} {y:.6f} {z:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
+    from eval.outputs import writing
+
+    with writing(option, path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "w") as fh:
+            for s in states:
+                q = Rotation.from_matrix(s.T_world_body[:3, :3]).as_quat()  # x, y, z, w
+                x, y, z = s.T_world_body[:3, 3]
+                fh.write(f"{s.t_ns * 1e-9:.9f} {x:.6f} {y:.6f} {z:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
 
 
 def umeyama_ate(est_xyz: np.ndarray, ref_xyz: np.ndarray) -> float:
@@ -88,6 +91,7 @@ def localize(
     from tqdm import tqdm
 
     from eval.eval_traj import require_streams
+    from eval.outputs import check_output_file
     from hw import open_recording
     from hw.errors import ConfigError
     from hw.records import LidarScan
@@ -96,6 +100,11 @@ def localize(
 
     if mode not in MODES:
         raise ConfigError(f"--mode: expected one of {', '.join(MODES)}, got {mode!r}")
+    check_output_file(out, "--out")  # before the run, not after it
+    if imu_out is not None:
+        check_output_file(imu_out, "--imu-out")
+        if imu_out.resolve() == out.resolve():
+            raise ConfigError(f"--imu-out {imu_out} is the --out file: the IMU-rate states would replace the scan states")
     console = Console()
     nav_cfg = _load_nav_config(config)  # a bad file is reported before the recording is opened
     with open_recording(recording) as rec:
@@ -117,7 +126,7 @@ def localize(
     scans, imus = by_kind["scan"], by_kind["imu"]
     _write_tum(out, scans)
     if imu_out is not None:
-        _write_tum(imu_out, imus)
+        _write_tum(imu_out, imus, "--imu-out")
     health = Counter(s.health.value for s in scans)
     console.print(f"{len(scans)} scan states -> {out} ({wall:.1f} s wall); health: {dict(health)}")
     console.print(f"skipped: {loc.skipped.summary()}; re-initialisations: {loc.reinitializations}")

@@ -327,6 +327,13 @@ def _truth_at_estimate_stamps(arrays: dict) -> Trajectory:
 
 def write_outputs(out_dir: Path, metrics: dict, arrays: dict, run: RunResult, config_yaml: str) -> None:
     """metrics.json, fused/lidar_only/truth .tum, config.yaml, nav_effective.yaml, plots/*.png and report.md."""
+    from eval.outputs import writing
+
+    with writing("output folder", out_dir):  # a full disk or a read-only file system: one line naming the folder
+        _write_outputs(out_dir, metrics, arrays, run, config_yaml)
+
+
+def _write_outputs(out_dir: Path, metrics: dict, arrays: dict, run: RunResult, config_yaml: str) -> None:
     from eval.report import write_plots, write_report
     from eval.tum import write_tum
 
@@ -381,10 +388,12 @@ def evaluate_recording(
 ) -> dict:
     """Run both localizers on ``path``, evaluate, write ``out_dir``; returns the metrics dict."""
     from eval.config import SaaConfig
+    from eval.outputs import check_output_dir
 
     cfg = config if config is not None else SaaConfig()
     if opts.estimate is not None:
         raise EvalError("external estimates are evaluated with evaluate_estimate()")
+    check_output_dir(out_dir, "output folder")
     if opts.lever_arm_m is None:
         opts = EvalOptions(**{**opts.__dict__, "lever_arm_m": tuple(cfg.rig.gnss_lever_arm_m)})
     _check_truth_available(path, opts, topics)  # fail before minutes of localization, not after
@@ -420,10 +429,12 @@ def evaluate_estimate(
     This is the path for recordings without LIDAR (e.g. a wheel-odometry bag): the localizers do not run.
     """
     from eval.config import SaaConfig
+    from eval.outputs import check_output_dir
     from eval.tum import read_tum
     from hw import open_recording
 
     cfg = config if config is not None else SaaConfig()
+    check_output_dir(out_dir, "output folder")
     run = RunResult(recording=str(path))
     if Path(estimate).is_dir():
         raise EvalError(f"estimate {estimate}: is a directory; expected a TUM file or a pose/odometry topic of {path}")

@@ -363,6 +363,58 @@ def test_localize_config_is_the_root_file_or_its_nav_section(tmp_path, monkeypat
     assert not (tmp_path / "o.tum").exists()
 
 
+def test_output_paths_are_checked_before_the_run(tmp_path, monkeypatch, capsys):
+    rec = tmp_path / "never-opened.bag"  # every check below comes before the recording is opened
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    a_file = tmp_path / "file"
+    a_file.write_text("")
+    # before: "[Errno 21] Is a directory" after the whole run, without naming --out; a FileExistsError traceback
+    assert one_error(monkeypatch, capsys, "localize", rec, "--out", folder) == (
+        f"saa: error: --out {folder}: is a directory, expected a file path"
+    )
+    assert one_error(monkeypatch, capsys, "localize", rec, "--out", a_file / "x.tum") == (
+        f"saa: error: --out {a_file / 'x.tum'}: {a_file} is a file, not a folder"
+    )
+    assert one_error(monkeypatch, capsys, "localize", rec, "--out", tmp_path / "k.tum", "--imu-out", folder) == (
+        f"saa: error: --imu-out {folder}: is a directory, expected a file path"
+    )
+    same = tmp_path / "k.tum"
+    assert one_error(monkeypatch, capsys, "localize", rec, "--out", same, "--imu-out", same) == (
+        f"saa: error: --imu-out {same} is the --out file: the IMU-rate states would replace the scan states"
+    )
+    # before: a traceback after the whole evaluation
+    assert one_error(monkeypatch, capsys, "eval-traj", rec, "--out", a_file) == (
+        f"saa: error: --out {a_file}: is a file, expected a folder"
+    )
+    assert one_error(monkeypatch, capsys, "eval-traj", rec, rec, "--out", a_file / "sub") == (
+        f"saa: error: --out {a_file / 'sub'}: {a_file} is a file, not a folder"
+    )
+    # the library too (a batch's subfolder that is a file fails that recording before its run)
+    from eval.eval_traj import evaluate_estimate, evaluate_recording
+    from eval.outputs import OutputError
+
+    with pytest.raises(OutputError, match="^output folder .*: is a file, expected a folder$"):
+        evaluate_recording(rec, a_file)
+    with pytest.raises(OutputError, match="^output folder .*: is a file, expected a folder$"):
+        evaluate_estimate(rec, a_file, "x.tum")
+    assert not same.exists() and a_file.read_text() == ""
+
+
+def test_localize_write_error_is_one_line():
+    from types import SimpleNamespace
+
+    from eval.cli_nav import _write_tum
+    from eval.outputs import OutputError
+
+    if not Path("/dev/full").exists():
+        pytest.skip("no /dev/full on this system")
+    state = SimpleNamespace(t_ns=1_000_000_000, T_world_body=np.eye(4))
+    # before: an OSError traceback (ENOSPC)
+    with pytest.raises(OutputError, match=r"^--out /dev/full: cannot write: No space left on device$"):
+        _write_tum(Path("/dev/full"), [state] * 2000)
+
+
 # ---------------------------------------------------------------------------------------------- perception
 def test_project_lidar_and_calib_options(tmp_path, monkeypatch, capsys):
     f = tmp_path / "x"
