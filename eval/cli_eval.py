@@ -183,6 +183,10 @@ def eval_traj(
             out.mkdir(parents=True, exist_ok=True)
             (out / "summary.json").write_text(dumps_json(results, default=str) + "\n")
     console.print(summary_table(results))
+    for r in results:
+        if r.get("fused_never_initialized"):
+            console.print(f"[yellow]warning[/yellow] {r['recording']}: the fused localizer never finished its "
+                          "initialisation (no IMU fused): its rows are LIDAR-only odometry, not a fused result")
     errors = [r for r in results if "error" in r]
     for r in errors:
         console.print(f"[red]error[/red] {r['error']}")

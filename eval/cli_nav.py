@@ -101,6 +101,8 @@ def localize(
     if mode not in MODES:
         raise ConfigError(f"--mode: expected one of {', '.join(MODES)}, got {mode!r}")
     check_output_file(out, "--out")  # before the run, not after it
+    if imu_out is not None and mode == "lidar_only":
+        raise ConfigError("--imu-out: the lidar_only mode has no IMU-rate states (use --mode fused)")
     if imu_out is not None:
         check_output_file(imu_out, "--imu-out")
         if imu_out.resolve() == out.resolve():
@@ -130,6 +132,13 @@ def localize(
     health = Counter(s.health.value for s in scans)
     console.print(f"{len(scans)} scan states -> {out} ({wall:.1f} s wall); health: {dict(health)}")
     console.print(f"skipped: {loc.skipped.summary()}; re-initialisations: {loc.reinitializations}")
+    never = mode == "fused" and scans and health["initializing"] == len(scans)
+    if never:
+        console.print(f"[yellow]warning[/yellow] the fused localizer never finished its initialisation: all "
+                      f"{len(scans)} states in {out} are LIDAR odometry alone, no IMU was fused")
+    if imu_out is not None and not imus:
+        console.print(f"[yellow]warning[/yellow] no IMU-rate states: {imu_out} is empty"
+                      + (" (the localizer never left its initialisation)" if never else ""))
 
 
 def _rss_mb() -> float:

@@ -301,6 +301,11 @@ def evaluate_run(run: RunResult, opts: EvalOptions) -> tuple[dict, dict]:
             metrics[name]["health_counts"] = run.health[name]
         if name in run.wall_s and run.counts.get("lidar"):
             metrics[name]["wall_ms_per_scan"] = 1000.0 * run.wall_s[name] / run.counts["lidar"]
+    hc = run.health.get("fused", {})
+    if hc and hc.get("initializing", 0) == sum(hc.values()):
+        # Every fused pose is from the (re-)initialisation, i.e. LIDAR odometry alone: no IMU was fused (KITTI's
+        # first 10 scans, all inside a 1.9 s gap of its IMU). Its numbers are not a fused result.
+        metrics["fused_never_initialized"] = True
     if "fused" in metrics and "lidar_only" in metrics:
         lo = metrics["lidar_only"]["ate_rmse_m"]
         metrics["fused_over_lidar_only_ate"] = metrics["fused"]["ate_rmse_m"] / lo if lo > 0 else None

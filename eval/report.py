@@ -131,8 +131,15 @@ def write_report(path: Path, metrics: dict, plots: list[Path]) -> None:
             f"not used, {len(tr['dropouts'])} dropouts; noise floor {_fmt(tr.get('noise_floor_m'))} m "
             "(an estimate closer to GNSS than this cannot be shown better by it)",
         ]
+    never = metrics.get("fused_never_initialized", False)
+    if never:
+        n = sum(metrics["fused"].get("health_counts", {}).values())
+        lines.append(f"- **The fused localizer never finished its initialisation**: all {n} of its poses are LIDAR "
+                     "odometry alone, no IMU was fused (see Skipped input), so its column is not a fused result")
     if metrics.get("fused_over_lidar_only_ate") is not None:
-        lines.append(f"- Fused / LIDAR-only ATE RMSE: **{metrics['fused_over_lidar_only_ate']:.3f}**")
+        ratio = metrics["fused_over_lidar_only_ate"]
+        lines.append(f"- Fused / LIDAR-only ATE RMSE: {ratio:.3f} (not a fused result)" if never
+                     else f"- Fused / LIDAR-only ATE RMSE: **{ratio:.3f}**")
     lines += ["", "| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for label, key in ROWS:
         lines.append(f"| {label} | " + " | ".join(_fmt(metrics[n].get(key)) for n in names) + " |")

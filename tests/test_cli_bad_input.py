@@ -415,6 +415,26 @@ def test_localize_write_error_is_one_line():
         _write_tum(Path("/dev/full"), [state] * 2000)
 
 
+def test_localize_kitti_start_without_imu_says_so(shared_data, tmp_path, monkeypatch, capsys):
+    kitti = shared_data / "kitti00"
+    if not (kitti / "velodyne_first10").is_dir():
+        pytest.skip("shared data: kitti00 not present")
+    out, imu_out = tmp_path / "k.tum", tmp_path / "kimu.tum"
+    # before: an empty kimu.tum without a word, and no sign that no scan was fused with the IMU (KITTI's first 10
+    # scans fall in a real 1.9 s gap of its IMU)
+    code, stdout, _ = run_saa(monkeypatch, capsys, "localize", kitti, "--out", out, "--imu-out", imu_out)
+    text = " ".join(stdout.split())
+    assert code == 0 and "10 scan states" in text and len(out.read_text().splitlines()) == 10
+    assert ("warning the fused localizer never finished its initialisation: all 10 states in "
+            f"{out} are LIDAR odometry alone, no IMU was fused") in text
+    assert f"warning no IMU-rate states: {imu_out} is empty (the localizer never left its initialisation)" in text
+    assert imu_out.read_text() == ""
+    assert one_error(monkeypatch, capsys, "localize", kitti, "--out", out, "--imu-out", imu_out,
+                     "--mode", "lidar_only") == (
+        "saa: error: --imu-out: the lidar_only mode has no IMU-rate states (use --mode fused)"
+    )
+
+
 # ---------------------------------------------------------------------------------------------- perception
 def test_project_lidar_and_calib_options(tmp_path, monkeypatch, capsys):
     f = tmp_path / "x"

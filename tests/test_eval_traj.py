@@ -191,6 +191,47 @@ def test_bad_options_are_one_line(tmp_path, sim_bag):
     assert r.returncode == 1 and "bad.yaml: invalid configuration: nav.smoother.lag_s" in r.stderr
 
 
+def _run_result(fused_health: dict[str, int]):
+    """A RunResult of both modes on a 30 m path with truth poses, without running the localizers."""
+    from eval.eval_traj import RunResult
+    from hw.records import PoseStamped
+
+    n = 30
+    t = 1_000_000_000 + np.arange(n) * 100_000_000
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, 0, 3], T[:, 1, 3] = np.arange(n) * 1.0, np.sin(np.arange(n) / 5.0)
+    run = RunResult(recording="r.bag", truth_poses=[PoseStamped(int(a), b) for a, b in zip(t, T, strict=True)])
+    for m, shift in (("fused", 0.05), ("lidar_only", 0.1)):
+        T_est = T.copy()
+        T_est[:, 2, 3] += shift * np.sin(np.arange(n))
+        run.estimates[m] = Trajectory.from_poses(t, T_est, m)
+    run.health = {"fused": fused_health, "lidar_only": {"ok": n}}
+    run.counts = {"lidar": n, "imu": 3, "gnss": 0}
+    return run
+
+
+def test_a_fused_run_that_never_initialised_is_not_reported_as_fused(tmp_path):
+    from eval.eval_traj import EvalOptions, evaluate_run, write_outputs
+
+    # before: "Fused / LIDAR-only ATE RMSE: **0.991**" on KITTI's 10 scans, all inside a gap of its IMU, although
+    # every fused pose was LIDAR odometry alone ("initializing")
+    metrics, arrays = evaluate_run(_run_result({"initializing": 30}), EvalOptions())
+    assert metrics["fused_never_initialized"] is True
+    run = _run_result({"initializing": 30})
+    write_outputs(tmp_path / "never", metrics, arrays, run, "")
+    report = (tmp_path / "never" / "report.md").read_text()
+    assert "**The fused localizer never finished its initialisation**: all 30 of its poses are LIDAR" in report
+    assert f"Fused / LIDAR-only ATE RMSE: {metrics['fused_over_lidar_only_ate']:.3f} (not a fused result)" in report
+    assert "ATE RMSE: **" not in report
+
+    metrics, arrays = evaluate_run(_run_result({"initializing": 5, "ok": 25}), EvalOptions())
+    assert "fused_never_initialized" not in metrics
+    write_outputs(tmp_path / "fused", metrics, arrays, run, "")
+    report = (tmp_path / "fused" / "report.md").read_text()
+    assert f"Fused / LIDAR-only ATE RMSE: **{metrics['fused_over_lidar_only_ate']:.3f}**" in report
+    assert "never finished" not in report
+
+
 def test_batch_over_a_folder_in_parallel(tmp_path, sim_bag):
     folder = tmp_path / "recs"
     folder.mkdir()
