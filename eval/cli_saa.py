@@ -16,7 +16,7 @@ def _default_tracks() -> Path:
 
 def saa_eval(
     encounters: int = typer.Option(1000, "--encounters", min=1, help="Number of encounters."),
-    seed: int = typer.Option(0, "--seed", help="Random seed of the encounter draw."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Random seed of the encounter draw (>= 0)."),
     out: Path = typer.Option(..., "--out", help="Output folder (created)."),
     workers: int = typer.Option(0, "--workers", min=0, help="Processes (0 = all CPUs)."),
     ray: str = typer.Option(None, "--ray", help="Run on Ray: cluster address, or 'local' for a local Ray."),
@@ -162,7 +162,7 @@ def _same(a, b) -> bool:
 
 def bench_encounters(
     encounters: int = typer.Option(24, "--encounters", min=1, help="Encounters to time: the first N of the draw."),
-    seed: int = typer.Option(7, "--seed", help="Seed of the draw (of 1000 encounters, as the official battery)."),
+    seed: int = typer.Option(7, "--seed", min=0, help="Seed of the draw (of 1000 encounters, as the official battery)."),
     workers: int = typer.Option(0, "--workers", min=0, help="Processes of the parallel run (0 = all CPUs)."),
 ) -> None:
     """Battery throughput: the same encounters (all three policies each) run serially in this process as the

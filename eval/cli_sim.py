@@ -127,7 +127,7 @@ def _summary(title: str, out: Path, counts: dict[str, int], span_s: float, path_
 @sim_app.command("flight")
 def flight(
     out: Path = typer.Option(..., "--out", help="Bag folder to create (must not exist)."),
-    seed: int = typer.Option(None, "--seed", help="Random seed (default 0)."),
+    seed: int = typer.Option(None, "--seed", min=0, help="Random seed, >= 0 (default 0)."),
     duration: float = typer.Option(None, "--duration", help="Flight duration, s (default 60)."),
     intruder: bool = typer.Option(None, "--intruder/--no-intruder", help="Intruder drone (default on)."),
     camera: bool = typer.Option(None, "--camera/--no-camera", help="Render 640x360 images at 5 Hz (default off)."),
@@ -168,7 +168,7 @@ def flight(
 def kitti_replay(
     kitti: Path = typer.Option(..., "--kitti", help="The kitti00 folder (KittiEquivBiasedImu.txt, poses, calib)."),
     out: Path = typer.Option(..., "--out", help="Bag folder to create (must not exist)."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the street scene and the LIDAR noise (>= 0)."),
     duration: float = typer.Option(None, "--duration", help="Replay only the first S seconds of the truth."),
     storage: str = typer.Option("mcap", "--storage", help="mcap or sqlite3."),
 ) -> None:
@@ -192,7 +192,7 @@ def kitti_replay(
 
 def bench_sim(
     duration: float = typer.Option(10.0, "--duration", help="Simulated seconds to time."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", min=0),
     camera: bool = typer.Option(False, "--camera/--no-camera"),
     naive_rays: int = typer.Option(300, "--naive-rays", help="Rays for the per-ray baseline sample."),
 ) -> None:

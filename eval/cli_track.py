@@ -36,7 +36,7 @@ def track_eval(
     ownship_offset: str = typer.Option("0,0,0", help="Ownship (hovering) position relative to the track centroid, m."),
     clutter_rate: float = typer.Option(0.02, help="False detections per scan (Poisson)."),
     fg_q: float = typer.Option(0.0, help="Chain jerk density (m^2/s^7); 0 = chosen by NIS (truth-free)."),
-    seed: int = typer.Option(0, help="Seed of the detection simulation."),
+    seed: int = typer.Option(0, min=0, help="Seed of the detection simulation (>= 0)."),
 ) -> None:
     """Run the factor-graph tracker, the thesis KF, a grid-searched CV KF and hold-last-detection on the same
     detections of real drone trajectories; write metrics and plots to DIR and print the comparison."""

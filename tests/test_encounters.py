@@ -516,3 +516,14 @@ def test_hindsight_margin_tells_an_avoidable_probe_from_one_that_came_too_late()
     # a head-on at 6 m/s closing from 8 m: the jerk ramp and latency leave no escape
     head_on = np.array([8.0, 0.0, 10.0]) + t * np.array([-4.0, 0.0, 0.0])
     assert hindsight_best_margin(g, probe, head_on, 0.1) < 0.0
+
+
+def test_saa_eval_refuses_a_negative_seed_before_writing(tmp_path, monkeypatch, capsys):
+    # before: "ValueError: expected non-negative integer" from numpy, with out/config.yaml already written
+    from tests.test_cli_bad_input import run_saa
+
+    for args in (("saa-eval", "--encounters", "1", "--seed=-1", "--workers", "1", "--out", tmp_path / "o"),
+                 ("bench", "encounters", "--encounters", "1", "--seed", "-2")):
+        code, _, err = run_saa(monkeypatch, capsys, *args)
+        assert code == 2 and "Invalid value for '--seed': Input should be greater than or equal to 0" in err, err
+    assert not (tmp_path / "o").exists()

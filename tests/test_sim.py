@@ -415,3 +415,25 @@ def test_static_hover_with_a_hovering_intruder_sees_it_on_every_sweep():
     assert len(scans) >= 24 and min(n) >= 2, n
     _, n0 = near(static_hover_records(1.0))
     assert max(n0) == 0, n0
+
+
+def test_a_negative_seed_is_refused_in_one_line(tmp_path, monkeypatch, capsys):
+    # before: "ValueError: expected non-negative integer" tracebacks from numpy's SeedSequence
+    from eval.sim.kitti_replay import KittiReplayConfig
+    from tests.test_cli_bad_input import run_saa
+
+    with pytest.raises(ValidationError, match="seed\n  Input should be greater than or equal to 0"):
+        FlightConfig(seed=-3)
+    with pytest.raises(ValidationError, match="seed\n  Input should be greater than or equal to 0"):
+        KittiReplayConfig(seed=-1)
+    cfg = tmp_path / "fc.yaml"
+    cfg.write_text("seed: -3\n")
+    code, _, err = run_saa(monkeypatch, capsys, "sim", "flight", "--out", tmp_path / "o", "--config", cfg)
+    assert (code, err.strip()) == (1, f"saa: error: {cfg}: flight config: seed: Input should be greater than or "
+                                      "equal to 0")
+    for args in (("sim", "flight", "--out", tmp_path / "o", "--duration", "0.5", "--seed", "-1"),
+                 ("sim", "kitti-replay", "--kitti", tmp_path, "--out", tmp_path / "o", "--seed", "-1"),
+                 ("bench", "sim", "--seed", "-1")):
+        code, _, err = run_saa(monkeypatch, capsys, *args)
+        assert code == 2 and "Invalid value for '--seed': Input should be greater than or equal to 0" in err, err
+    assert not (tmp_path / "o").exists()

@@ -285,3 +285,14 @@ def test_metrics_without_a_figure_are_null_never_nan(tmp_path):
     m = _strict_json((tmp_path / "o" / "metrics.json").read_text())
     assert m["factor_graph"]["pos_rmse_m"] is None and m["tracks"] == 1
     _strict_json((tmp_path / "o" / "details.json").read_text())
+
+
+def test_cli_refuses_a_negative_seed(tmp_path, monkeypatch, capsys):
+    # before: "ValueError: expected non-negative integer" from numpy's default_rng
+    from tests.test_cli_bad_input import run_saa
+
+    t = np.arange(0, 3, 0.01)
+    p = _write_track(tmp_path / "s.csv", t + 10.0, _figure_eight(t))
+    code, _, err = run_saa(monkeypatch, capsys, "track-eval", p, "--out", tmp_path / "o", "--seed=-1")
+    assert code == 2 and "Invalid value for '--seed': Input should be greater than or equal to 0" in err, err
+    assert not (tmp_path / "o").exists()

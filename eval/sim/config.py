@@ -107,7 +107,7 @@ class FlightConfig(_Strict):
     the city is therefore at ``z = -start_altitude_m``. ``start_time_ns`` is the stamp of t = 0.
     """
 
-    seed: int = 0
+    seed: int = Field(0, ge=0, description="numpy seeds are non-negative")
     duration_s: float = Field(60.0, gt=0, le=7200)
     start_time_ns: int = Field(1_767_225_600_000_000_000, ge=0, description="2026-01-01T00:00:00Z by default")
     intruder: bool = True

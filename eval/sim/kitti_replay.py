@@ -75,7 +75,7 @@ _DROPOUT_POSE_MARGIN_S = 0.15
 class KittiReplayConfig(StrictConfig):
     """Options of the KITTI replay."""
 
-    seed: int = 0
+    seed: int = Field(0, ge=0, description="numpy seeds are non-negative")
     duration_s: float | None = Field(None, gt=0, description="replay only the first S seconds of the truth")
     lidar: LidarModel = LidarModel()
     lidar_noise: bool = True
