@@ -41,14 +41,14 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator, model_validator
 
 from hw.config_base import StrictConfig
 from hw.errors import ConfigError, ReaderError
 from saa_guidance.config import GuidanceConfig
 from saa_guidance.guidance import Guidance, NavState
 from saa_guidance.spline import CubicSplineTrajectory
-from saa_perception.detection_model import CameraModelConfig
+from saa_perception.detection_model import DEFAULT_TARGETS, CameraModelConfig
 from saa_perception.tracking.config import VLP16_CONFIRM_M_OF_N
 from saa_perception.types import Detection, PredictedState, TrackEstimate
 
@@ -83,9 +83,11 @@ class EncounterConfig(_Strict):
     """How encounters are drawn and simulated."""
 
     dt_s: float = Field(0.1, gt=0, le=0.2, description="scan, guidance and logging period (VLP-16 at 10 Hz), s")
-    altitude_m: float = Field(10.0, description="mission altitude, m")
-    own_speed_mps: tuple[float, float] = (1.0, 3.0)
-    intruder_speed_mps: tuple[float, float] = (0.3, 4.0)
+    altitude_m: float = Field(10.0, gt=0, description="mission altitude (above the ground at z = 0), m")
+    own_speed_mps: tuple[float, float] = Field((1.0, 3.0), description="cruise speed drawn from [low, high], m/s")
+    intruder_speed_mps: tuple[float, float] = Field(
+        (0.3, 4.0), description="intruder speed drawn from [low, high] (0: hovering), m/s"
+    )
     miss_h_max_m: float = Field(1.5, ge=0, description="nominal horizontal miss distance drawn from [0, this], m")
     miss_v_max_m: float = Field(0.5, ge=0, description="nominal vertical miss drawn from [-this, this], m")
     crossing_angles_deg: tuple[float, ...] = (30.0, 60.0, 90.0, 120.0, 150.0)
@@ -161,6 +163,42 @@ class EncounterConfig(_Strict):
         "NMACs 25 -> 15 (10 fixed, none new), LoWC 452 -> 411, return p95 11.4 -> 11.3 s, dev p95 7.65 -> 7.60 m; "
         "2 of 10: 18 / 421; 2 of 25: 15 (1 new) / 400, dev p95 7.71 m",
     )
+
+    # The draw (_draw_one) feeds these straight to rng.uniform / rng.choice, which take a reversed range or an empty
+    # list without a word (or fail deep inside numpy): each is checked here, by name, before anything is written.
+    @field_validator("own_speed_mps", "intruder_speed_mps")
+    @classmethod
+    def _speed_range(cls, v: tuple[float, float], info) -> tuple[float, float]:
+        lo, hi = v
+        own = info.field_name == "own_speed_mps"  # the mission needs the ownship moving; an intruder may hover
+        if not ((0 < lo) if own else (0 <= lo)) or not lo <= hi:
+            raise ValueError(f"expected (low, high) with {'0 <' if own else '0 <='} low <= high, m/s, got {v}")
+        return v
+
+    @field_validator("kind_weights", "target_weights")
+    @classmethod
+    def _weights(cls, v: dict[str, float], info) -> dict[str, float]:
+        # an unknown kind is generate_encounters' error; an unknown target would only fail inside the workers
+        unknown = sorted(set(v) - set(DEFAULT_TARGETS))
+        if info.field_name == "target_weights" and unknown:
+            raise ValueError(f"unknown target(s) {unknown} (known: {', '.join(DEFAULT_TARGETS)})")
+        if any(w < 0 for w in v.values()) or sum(v.values()) <= 0:
+            raise ValueError(f"weights must be >= 0 with a positive sum, got {v}")
+        return v
+
+    @field_validator("tracker_confirm_m_of_n")
+    @classmethod
+    def _m_of_n(cls, v: tuple[int, int]) -> tuple[int, int]:
+        if not 1 <= v[0] <= v[1]:
+            raise ValueError(f"expected (M, N) with 1 <= M <= N, got {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _drawable(self):
+        if not self.crossing_angles_deg and self.kind_weights.get("crossing", 0.0) > 0:
+            raise ValueError(f"crossing_angles_deg is empty but kind_weights gives crossing the weight "
+                             f"{self.kind_weights['crossing']:g}: list at least one angle, or weight crossing 0")
+        return self
 
 
 @dataclass
