@@ -103,6 +103,7 @@ def track_eval(
         else:
             te.simulate_detections(tr, cfg, model, rng)
         data.append(tr)
+    te.check_target_detected(data, cfg, model)  # before any tracker runs or any file is written
     # progress ticks: one per CV grid value (all tracks), then one per track and run
     n_runs = len(cfg.cv_q_grid) + len(data) * (4 + (len(cfg.factor_graph_q_grid) if cfg.factor_graph_q is None else 0))
     t0 = time.perf_counter()

@@ -39,7 +39,7 @@ from pydantic import Field
 
 from eval.jsonio import dumps_json
 from hw.config_base import StrictConfig
-from hw.errors import ReaderError, SaaError
+from hw.errors import ConfigError, ReaderError, SaaError
 from hw.recording import SkipCounter, drop_stamp_glitches
 from saa_perception.detection_model import DetectionModel, DetectionModelConfig
 from saa_perception.tracking import TrackerConfig, build_tracker
@@ -51,6 +51,7 @@ __all__ = [
     "TrackFileError",
     "attach_detections",
     "calibrate_fg_q",
+    "check_target_detected",
     "evaluate",
     "grid_search_cv",
     "load_track",
@@ -309,6 +310,30 @@ def simulate_detections(track: TrackData, cfg: EvalConfig, model: DetectionModel
     track.detections = [
         d if ok else [x for x in d if x.source == "clutter-sim"] for d, ok in zip(dets, track.valid, strict=True)
     ]
+
+
+def check_target_detected(tracks: Sequence[TrackData], cfg: EvalConfig, model: DetectionModel) -> None:
+    """Raise :class:`hw.errors.ConfigError` when no scan of any track holds a target detection (clutter aside):
+    no tracker could follow the target, every figure would be undefined, and a run folder of them looks like a
+    result. The message says why: a detection probability of 0, or every track out of the detection model's range
+    from the ownship."""
+    if any(x.source != "clutter-sim" for tr in tracks for scan in tr.detections for x in scan):
+        return
+    n_scans = sum(int(tr.valid.sum()) for tr in tracks)
+    ranges = np.concatenate([np.linalg.norm(tr.truth_m[tr.valid] - tr.ownship_m, axis=1) for tr in tracks
+                             if tr.ownship_m is not None] or [np.zeros(0)])
+    span = f"{ranges.min():.1f}-{ranges.max():.1f} m" if ranges.size else "unknown"
+    lo, hi = model.config.lidar.min_range_m, model.config.lidar.max_range_m
+    if cfg.pd_override == 0:
+        reason = "the detection probability is 0 (--pd 0)"
+    elif cfg.pd_override is None and ranges.size and np.all((ranges < lo) | (ranges > hi)):
+        reason = (f"every track is out of the detection model's range ({lo:g}-{hi:g} m) from the ownship: the target "
+                  f"is {span} away (ownship offset {tuple(cfg.ownship_offset_m)} m from the track centroid)")
+    else:
+        pd = "the geometric VLP-16 Pd" if cfg.pd_override is None else f"pd {cfg.pd_override:g}"
+        reason = f"{pd} gave none in {n_scans} scans with truth (target {span} from the ownship)"
+    names = ", ".join(tr.name for tr in tracks)
+    raise ConfigError(f"no detection of the target on any track ({names}): {reason}; nothing to score")
 
 
 def attach_detections(track: TrackData, scans: dict[int, list[Detection]], source: str = "detections") -> int:

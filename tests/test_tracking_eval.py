@@ -296,3 +296,35 @@ def test_cli_refuses_a_negative_seed(tmp_path, monkeypatch, capsys):
     code, _, err = run_saa(monkeypatch, capsys, "track-eval", p, "--out", tmp_path / "o", "--seed=-1")
     assert code == 2 and "Invalid value for '--seed': Input should be greater than or equal to 0" in err, err
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_refuses_a_run_with_no_target_detection_and_says_why(tmp_path, monkeypatch, capsys):
+    # before: exit 0, an all-NaN table and "wrote 5 files"
+    from tests.test_cli_bad_input import one_error
+
+    t = np.arange(0, 3, 0.01)
+    p = _write_track(tmp_path / "s.csv", t + 10.0, _figure_eight(t))
+    out = tmp_path / "o"
+    assert one_error(monkeypatch, capsys, "track-eval", p, "--out", out, "--pd", "0") == (
+        "saa: error: no detection of the target on any track (s): the detection probability is 0 (--pd 0); "
+        "nothing to score"
+    )
+    line = one_error(monkeypatch, capsys, "track-eval", p, "--out", out, "--pd", "model", "--ownship-offset",
+                     "10000,0,0")
+    assert line.startswith("saa: error: no detection of the target on any track (s): every track is out of the "
+                           "detection model's range (1-100 m) from the ownship: the target is 99"), line
+    assert line.endswith("m away (ownship offset (10000.0, 0.0, 0.0) m from the track centroid); nothing to score")
+    assert not out.exists()
+    # the library check itself: one detected scan on one track is enough
+    from hw.errors import ConfigError
+
+    cfg = _small_cfg(pd_override=0.0, clutter_rate=0.0)
+    tr = te.load_track(p, cfg)
+    model = te.default_detection_model(cfg)
+    te.simulate_detections(tr, cfg, model, np.random.default_rng(0))
+    with pytest.raises(ConfigError, match="the detection probability is 0"):
+        te.check_target_detected([tr], cfg, model)
+    cfg1 = _small_cfg(pd_override=1.0, clutter_rate=0.0)
+    te.simulate_detections(tr, cfg1, model, np.random.default_rng(0))
+    te.check_target_detected([tr], cfg1, model)
+
