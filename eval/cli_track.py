@@ -86,6 +86,16 @@ def track_eval(
     console = Console(width=None if sys.stdout.isatty() else 170)  # a log file gets the whole table
     model = te.default_detection_model(cfg)
     model.target(cfg.target)  # unknown target names fail here, before any work
+    # The model scatters clutter over a disc of clutter_radius_m around the ownship. At (radius / assoc_radius)^2
+    # per scan one false detection falls, on average, within the scoring's association radius of any point of that
+    # disc: the trackers then follow clutter as often as the target (and each scan costs the square of the count).
+    max_clutter = (model.config.clutter_radius_m / cfg.assoc_radius_m) ** 2
+    if clutter_rate > max_clutter:
+        raise ConfigError(
+            f"--clutter-rate: expected at most {max_clutter:g} false detections per scan, got {clutter_rate:g} (at "
+            f"{max_clutter:g}, one falls on average within the {cfg.assoc_radius_m:g} m association radius of any "
+            f"point of the {model.config.clutter_radius_m:g} m clutter disc)"
+        )
     rng = np.random.default_rng(cfg.seed)
     data = []
     for i, path in enumerate(tracks):

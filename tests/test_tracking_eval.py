@@ -328,3 +328,15 @@ def test_cli_refuses_a_run_with_no_target_detection_and_says_why(tmp_path, monke
     te.simulate_detections(tr, cfg1, model, np.random.default_rng(0))
     te.check_target_detected([tr], cfg1, model)
 
+
+def test_cli_caps_the_clutter_rate_at_what_the_scoring_can_tell_from_the_target(tmp_path, monkeypatch, capsys):
+    # before: --clutter-rate 1e6 ran for ever without a word (a million detections per scan through four trackers)
+    from tests.test_cli_bad_input import one_error
+
+    t = np.arange(0, 3, 0.01)
+    p = _write_track(tmp_path / "s.csv", t + 10.0, _figure_eight(t))
+    assert one_error(monkeypatch, capsys, "track-eval", p, "--out", tmp_path / "o", "--clutter-rate", "1e6") == (
+        "saa: error: --clutter-rate: expected at most 16 false detections per scan, got 1e+06 (at 16, one falls on "
+        "average within the 2 m association radius of any point of the 8 m clutter disc)"
+    )
+    assert not (tmp_path / "o").exists()
