@@ -17,6 +17,7 @@ from __future__ import annotations
 import errno
 import heapq
 import itertools
+import math
 import os
 import socket
 import threading
@@ -205,6 +206,14 @@ class LiveStreamer:
     ) -> None:
         if not speed > 0:
             raise ConfigError(f"replay speed must be positive, got {speed}")
+        # checked here, not at the first sendto() (OverflowError, EINVAL) or in the schedule (NaN, a wait for ever)
+        for what, port in (("lidar port", lidar_port), ("position port", position_port)):
+            if port is not None and not 1 <= port <= 65535:
+                raise ConfigError(f"replay {what}: expected a UDP port in 1..65535, got {port}")
+        if not (math.isfinite(start_delay_s) and start_delay_s >= 0):
+            raise ConfigError(f"replay start delay: expected a finite number of seconds >= 0, got {start_delay_s}")
+        if max_duration_s is not None and not (math.isfinite(max_duration_s) and max_duration_s > 0):
+            raise ConfigError(f"replay duration: expected a finite number of seconds > 0, got {max_duration_s}")
         if host not in ("127.0.0.1", "localhost", "::1") and not host.startswith("127."):
             raise ConfigError(f"replay sends to this machine only (loopback), not to {host!r}")
         self.source = source

@@ -198,3 +198,28 @@ def test_replay_order_gives_each_feed_entry_to_one_scan(shared_data, tmp_path):
     assert len(scans) == 1 and 0 <= scans[0].t_ns - starts[2] < 2_000_000
     before = [r.t_ns for r in out[:out.index(scans[0])]]
     assert before[-1] == s0 - 5_000_000 and len(out) == 41  # every IMU sample, the scan right after its own
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        # before: OverflowError / OSError [Errno 22] tracebacks at the first sendto()
+        (("--lidar-port=70000",), "replay lidar port: expected a UDP port in 1..65535, got 70000"),
+        (("--lidar-port=0",), "replay lidar port: expected a UDP port in 1..65535, got 0"),
+        (("--position-port=-1",), "replay position port: expected a UDP port in 1..65535, got -1"),
+        # before: a ValueError traceback (nan), a wait for ever (inf), "1 stalls skipped over" (-1)
+        (("--delay=nan",), "replay start delay: expected a finite number of seconds >= 0, got nan"),
+        (("--delay=inf",), "replay start delay: expected a finite number of seconds >= 0, got inf"),
+        (("--delay=-1",), "replay start delay: expected a finite number of seconds >= 0, got -1.0"),
+        # before: exit 0 after sending 1 and 0 packets; nan streamed the whole recording
+        (("--duration", "0"), "replay duration: expected a finite number of seconds > 0, got 0.0"),
+        (("--duration=-1",), "replay duration: expected a finite number of seconds > 0, got -1.0"),
+        (("--duration=nan",), "replay duration: expected a finite number of seconds > 0, got nan"),
+    ],
+)
+def test_replay_options_are_checked_before_anything_is_sent(tmp_path, monkeypatch, capsys, args, message):
+    from tests.test_cli_bad_input import one_error
+
+    rec = tmp_path / "r.pcap"
+    rec.write_bytes(b"")  # never opened: the options fail first
+    assert one_error(monkeypatch, capsys, "replay", rec, "--to-live", *args) == f"saa: error: {message}"
