@@ -575,3 +575,46 @@ def test_an_empty_crossing_list_is_fine_when_crossings_are_not_drawn():
     cfg = EncounterConfig(crossing_angles_deg=(), kind_weights={"head_on": 1.0, "crossing": 0.0},
                           intruder_speed_mps=(0.0, 0.0))
     assert {s.kind for s in generate_encounters(20, 0, cfg)} == {"head_on"}
+
+
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_ray_address_that_does_not_answer_fails_in_bounded_time(monkeypatch):
+    # before: ray.init retried for minutes (past 60 s in the audit) on an address with no cluster
+    import socket
+    import sys
+    import threading
+    import types
+
+    from eval.distributed import RayUnavailable, connect_ray
+
+    port = _closed_port()
+    with pytest.raises(RayUnavailable, match=rf"^cannot reach Ray at '127.0.0.1:{port}': nothing answers at "
+                                             rf"127.0.0.1:{port} \(Connection refused\)$"):
+        connect_ray(f"127.0.0.1:{port}")
+    with pytest.raises(RayUnavailable, match=r"--ray: expected 'local', 'auto', HOST:PORT or ray://HOST:PORT, got "
+                                             r"'head:x'"):
+        connect_ray("head:x")
+    # something listens but never answers as Ray: a stand-in ray.init that blocks, as the real one does there
+    release = threading.Event()
+    fake = types.SimpleNamespace(is_initialized=lambda: False, init=lambda **kw: release.wait(30))
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen()
+        addr = f"ray://127.0.0.1:{srv.getsockname()[1]}"
+        with pytest.raises(RayUnavailable, match=rf"^cannot reach Ray at '{addr}': no Ray cluster answered within "
+                                                 r"0.3 s$"):
+            connect_ray(addr, timeout_s=0.3)
+    release.set()
+    # a stand-in that fails at once: its error, on one line
+    fake.init = lambda **kw: (_ for _ in ()).throw(ConnectionError("Could not find any running Ray\ninstance."))
+    with pytest.raises(RayUnavailable, match=r"^cannot reach Ray at 'auto': Could not find any running Ray instance.$"):
+        connect_ray("auto")
+
