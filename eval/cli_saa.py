@@ -34,6 +34,7 @@ def saa_eval(
     ),
 ) -> None:
     """Fly N encounters under all three policies and write metrics.json, report.json, encounters.csv and plots."""
+    import contextlib
     import time
 
     import yaml
@@ -79,31 +80,51 @@ def saa_eval(
     real = None
     if tracks_dir.is_dir():
         real = enc.load_uav_tracks(tracks_dir, ecfg.dt_s)
+    elif tracks is not None and tracks.exists():
+        raise NotADirectoryError(f"--tracks {tracks}: not a folder (expected a folder of *.csv drone tracks)")
     elif tracks is not None:
         raise FileNotFoundError(f"tracks folder not found: {tracks}")
     else:
         console.print(f"[yellow]no real tracks at {tracks_dir}: the real_track encounter kind is left out[/]")
 
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(
-        yaml.safe_dump({"guidance": gcfg.model_dump(mode="json"), "encounters": ecfg.model_dump(mode="json"),
-                        "encounters_n": encounters, "seed": seed, "tracks": str(tracks_dir) if real else None},
-                       sort_keys=False)
-    )
     specs = enc.generate_encounters(encounters, seed, ecfg, real)
     if picked is not None:
         specs = [specs[i] for i in picked]
+    if ray is not None:  # a missing Ray, or a cluster that does not answer, fails here and in bounded time
+        from eval.distributed import connect_ray, require_ray
+
+        require_ray()
+        if ray not in ("", "local"):  # run_battery starts the local one itself
+            connect_ray(ray)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out}: is a file, not a folder")
+    # The folder is made before the battery (a path that cannot be made fails now, not after an hour of flying), and
+    # removed again if the battery does not finish: config.yaml is written with the results, so a folder holding
+    # one describes a finished run (and a rerun into an old run's folder never leaves its results under a new config).
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
     n_workers = workers or (os.cpu_count() or 1)
     where = f"Ray ({ray})" if ray is not None else f"{n_workers} process(es)"
     console.print(f"{len(specs)} encounters x {len(enc.POLICIES)} policies on {where}, tracker {ecfg.tracker}, "
                   f"sensing {ecfg.sensing}")
     t0 = time.perf_counter()
-    with tqdm(total=len(specs), unit="enc") as bar:
-        rows = enc.run_battery(specs, ecfg, gcfg, workers=n_workers, ray_address=ray, progress=bar.update)
+    try:
+        with tqdm(total=len(specs), unit="enc") as bar:
+            rows = enc.run_battery(specs, ecfg, gcfg, workers=n_workers, ray_address=ray, progress=bar.update)
+    except BaseException:  # an error or Ctrl-C: nothing of this run was written into the folder
+        if created:
+            with contextlib.suppress(OSError):  # not empty: someone else wrote there meanwhile, leave it
+                out.rmdir()
+        raise
     wall = time.perf_counter() - t0
     metrics, report = enc.aggregate(rows)
     report["wall_time_s"] = wall
     report["workers"] = n_workers if ray is None else f"ray:{ray}"
+    (out / "config.yaml").write_text(
+        yaml.safe_dump({"guidance": gcfg.model_dump(mode="json"), "encounters": ecfg.model_dump(mode="json"),
+                        "encounters_n": encounters, "seed": seed, "tracks": str(tracks_dir) if real else None},
+                       sort_keys=False)
+    )
     (out / "metrics.json").write_text(dumps_json(metrics))
     (out / "report.json").write_text(dumps_json(report))
     enc.write_encounter_table(rows, out / "encounters.csv")

@@ -618,3 +618,57 @@ def test_a_ray_address_that_does_not_answer_fails_in_bounded_time(monkeypatch):
     with pytest.raises(RayUnavailable, match=r"^cannot reach Ray at 'auto': Could not find any running Ray instance.$"):
         connect_ray("auto")
 
+
+def test_saa_eval_leaves_no_run_folder_when_it_cannot_finish(tmp_path, monkeypatch, capsys):
+    # before: out/config.yaml was written first, so a failed or interrupted run left a folder that looked like one
+    import eval.encounters as enc
+    from hw.errors import SaaError
+    from tests.test_cli_bad_input import one_error, run_saa
+
+    out = tmp_path / "o"
+    port = _closed_port()
+    assert one_error(monkeypatch, capsys, "saa-eval", "--encounters", "1", "--ray", f"127.0.0.1:{port}", "--out",
+                     out) == f"saa: error: cannot reach Ray at '127.0.0.1:{port}': nothing answers at 127.0.0.1:{port} " \
+                             "(Connection refused)"
+    assert not out.exists()
+
+    def broken(*a, **k):
+        raise SaaError("battery failed")
+
+    monkeypatch.setattr(enc, "run_battery", broken)
+    code, _, err = run_saa(monkeypatch, capsys, "saa-eval", "--encounters", "1", "--workers", "1", "--out", out)
+    assert code == 1 and err.strip().endswith("saa: error: battery failed") and "Traceback" not in err, err
+    assert not out.exists()
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(enc, "run_battery", interrupted)
+    code, _, _ = run_saa(monkeypatch, capsys, "saa-eval", "--encounters", "1", "--workers", "1", "--out", out)
+    assert code != 0 and not out.exists()  # click: "Aborted!"
+    # an earlier run's folder keeps its files, its config.yaml included, untouched
+    out.mkdir()
+    (out / "config.yaml").write_text("old: run\n")
+    run_saa(monkeypatch, capsys, "saa-eval", "--encounters", "1", "--workers", "1", "--out", out)
+    assert (out / "config.yaml").read_text() == "old: run\n"
+    # paths that are files, named as such (before: "tracks folder not found", a FileExistsError traceback)
+    f = tmp_path / "f"
+    f.write_text("")
+    assert one_error(monkeypatch, capsys, "saa-eval", "--encounters", "1", "--tracks", f, "--out", out) == (
+        f"saa: error: --tracks {f}: not a folder (expected a folder of *.csv drone tracks)"
+    )
+    assert one_error(monkeypatch, capsys, "saa-eval", "--encounters", "1", "--out", f) == (
+        f"saa: error: --out {f}: is a file, not a folder"
+    )
+
+
+def test_saa_eval_without_ray_installed_says_so_before_writing(tmp_path, monkeypatch, capsys):
+    import sys
+
+    from tests.test_cli_bad_input import one_error
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError, as on a machine without it
+    for address in ("local", "auto"):
+        assert one_error(monkeypatch, capsys, "saa-eval", "--encounters", "1", "--ray", address, "--out",
+                         tmp_path / "o") == "saa: error: --ray needs Ray: pip install 'saa[ray]'"
+    assert not (tmp_path / "o").exists()
