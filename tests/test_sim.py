@@ -437,3 +437,16 @@ def test_a_negative_seed_is_refused_in_one_line(tmp_path, monkeypatch, capsys):
         code, _, err = run_saa(monkeypatch, capsys, *args)
         assert code == 2 and "Invalid value for '--seed': Input should be greater than or equal to 0" in err, err
     assert not (tmp_path / "o").exists()
+
+
+def test_kitti_replay_on_a_file_says_it_is_not_a_folder(tmp_path, monkeypatch, capsys):
+    # before: "KITTI folder not found: x.bag" for a file that is there
+    from tests.test_cli_bad_input import one_error
+
+    bag = tmp_path / "x.bag"
+    bag.write_bytes(b"#ROSBAG V2.0\n")
+    assert one_error(monkeypatch, capsys, "sim", "kitti-replay", "--kitti", bag, "--out", tmp_path / "o") == (
+        f"saa: error: {bag}: a file, not a KITTI folder (expected a folder with KittiEquivBiasedImu.txt, the "
+        "ground-truth poses and the calibration)"
+    )
+    assert not (tmp_path / "o").exists()

@@ -475,6 +475,9 @@ def plan_kitti_replay(kitti_dir: str | Path, cfg: KittiReplayConfig | None = Non
     """Load the KITTI folder, align the truth to gravity, build the street scene and the sweep schedule."""
     cfg = cfg or KittiReplayConfig()
     kitti_dir = Path(kitti_dir)
+    if kitti_dir.exists() and not kitti_dir.is_dir():
+        raise NotADirectoryError(f"{kitti_dir}: a file, not a KITTI folder (expected a folder with "
+                                 f"KittiEquivBiasedImu.txt, the ground-truth poses and the calibration)")
     if not kitti_dir.is_dir():
         raise FileNotFoundError(f"KITTI folder not found: {kitti_dir}")
     rec, imu, gnss, truth = _load(kitti_dir)
