@@ -42,7 +42,7 @@ def _parse_colours(items: list[str] | None) -> list[tuple[str, tuple[int, int, i
 
 def bench_camera(
     trials: int = typer.Option(300, "--trials", min=1, help="Boxes placed wholly in the image per range and dt."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the placements, detection noise and drone attitudes."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the placements, detection noise and drone attitudes."),
     ranges: str = typer.Option("4,6,8,10,12,15", "--ranges", help="Target ranges from the camera (m), comma-separated."),
     dts: str = typer.Option("0,0.017", "--dts", help="Scan-to-frame offsets (s); 0.017: a 30 Hz webcam's worst."),
     scale: float = typer.Option(

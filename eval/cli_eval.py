@@ -232,7 +232,7 @@ def _run_batch(jobs, workers: int, ray_address: str | None) -> list[dict]:
 
 def demo(
     out: Path = typer.Option(Path("saa-demo"), "--out", help="Output folder."),
-    seed: int = typer.Option(7, "--seed", help="Simulation seed (also seeds the encounter battery)."),
+    seed: int = typer.Option(7, "--seed", min=0, help="Simulation seed (also seeds the encounter battery)."),
     duration: float = typer.Option(60.0, "--duration", help="Flight duration in seconds (60-120)."),
     encounters: int = typer.Option(
         24, "--encounters", min=0, help="Encounters of the avoidance battery under the 3 policies (0: skip)."

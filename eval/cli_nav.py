@@ -157,7 +157,7 @@ def bench_nav(
     memory_minutes: float = typer.Option(
         30.0, "--memory-minutes", help="Length of the simulated flight of the memory run (0 = skip it)."
     ),
-    memory_seed: int = typer.Option(11, "--memory-seed", help="Seed of the memory run's simulated flight."),
+    memory_seed: int = typer.Option(11, "--memory-seed", min=0, help="Seed of the memory run's simulated flight."),
 ) -> None:
     """Fused vs KISS-ICP-only on the same scans: per-scan latency, throughput, ATE, and RSS growth over a long run.
 

@@ -436,10 +436,10 @@ def sim_flight_detection(
 def bench_detect(
     scans: int = typer.Option(20, "--scans", help="Simulated city sweeps timed."),
     flight_s: float = typer.Option(20.0, "--flight-s", help="Simulated flight with an intruder (s; 0: skip)."),
-    flight_seed: int = typer.Option(1, "--flight-seed", help="Seed of that flight (1: several close passes)."),
+    flight_seed: int = typer.Option(1, "--flight-seed", min=0, help="Seed of that flight (1: several close passes)."),
     trials: int = typer.Option(10, "--trials", help="Ray-cast sweeps per target and range for the measured Pd."),
     kitti: Path = typer.Option(None, "--kitti", help="kitti00 folder: false detections on the 10 real scans."),
-    seed: int = typer.Option(3, "--seed"),
+    seed: int = typer.Option(3, "--seed", min=0),
     config: Path = typer.Option(None, "--config", help="PerceptionConfig YAML."),
 ) -> None:
     """Pd vs range (VLP-16 model, thesis Table 5.1, this detector on ray-cast sweeps) and the time per scan of

@@ -90,7 +90,7 @@ class EvalConfig(StrictConfig):
     pd_override: float | None = Field(1.0, ge=0, le=1, description="None: the geometric VLP-16 Pd")
     noise_sigma_m: float | None = Field(0.2, gt=0, description="None: the range-dependent noise model")
     clutter_rate: float = Field(0.02, ge=0)
-    seed: int = 0
+    seed: int = Field(0, ge=0)
     assoc_radius_m: float = Field(2.0, gt=0)
     horizons_s: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0)
     cv_q_grid: tuple[float, ...] = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0)

@@ -165,7 +165,7 @@ class DetectionModelConfig(_Strict):
         None, description="a forward camera confirming detections (None: no camera, no detection is confirmed)"
     )
     mc_samples: int = Field(4000, ge=100, description="Monte-Carlo samples per range in pd()")
-    seed: int = 7
+    seed: int = Field(7, ge=0)
     targets: dict[str, TargetSpec] = Field(default_factory=lambda: dict(DEFAULT_TARGETS))
 
 
