@@ -728,10 +728,19 @@ def test_os_errors_and_ctrl_c_are_one_line(tmp_path, monkeypatch, capsys):
 
     afile = tmp_path / "afile"
     afile.write_text("")
-    # before: FileExistsError tracebacks
+    # before: FileExistsError tracebacks (saa-eval now checks its --out up front)
     assert one_error(monkeypatch, capsys, "saa-eval", "--encounters", "1", "--workers", "1", "--out", afile) == (
-        f"saa: error: {afile}: is a file where a folder is needed"
+        f"saa: error: --out {afile}: is a file, not a folder"
     )
+
+    def mkdir_under_a_file():
+        (afile / "x").mkdir(parents=True, exist_ok=True)  # what a command's output folder does
+
+    monkeypatch.setattr(eval.cli, "app", mkdir_under_a_file)
+    with pytest.raises(SystemExit) as exc:
+        eval.cli.main()
+    assert exc.value.code == 1
+    assert capsys.readouterr().err == f"saa: error: {afile / 'x'}: {afile} is a file where a folder is needed\n"
     assert eval.cli._os_error_text(FileExistsError(17, "File exists", str(afile / "x" / "y"))) == (
         f"{afile / 'x' / 'y'}: {afile} is a file where a folder is needed"
     )

@@ -533,28 +533,28 @@ def test_saa_eval_refuses_a_negative_seed_before_writing(tmp_path, monkeypatch, 
     ("yaml_text", "message"),
     [
         # before: "ValueError: high - low < 0" tracebacks from rng.uniform, after config.yaml was written
-        ("own_speed_mps: [3.0, 1.0]", "own_speed_mps: Value error, expected (low, high) with 0 < low <= high, m/s, "
+        ("own_speed_mps: [3.0, 1.0]", "own_speed_mps: expected (low, high) with 0 < low <= high, m/s, "
                                       "got (3.0, 1.0)"),
-        ("own_speed_mps: [-1, -2]", "own_speed_mps: Value error, expected (low, high) with 0 < low <= high, m/s, "
+        ("own_speed_mps: [-1, -2]", "own_speed_mps: expected (low, high) with 0 < low <= high, m/s, "
                                     "got (-1.0, -2.0)"),
-        ("intruder_speed_mps: [2, 0.5]", "intruder_speed_mps: Value error, expected (low, high) with 0 <= low <= "
+        ("intruder_speed_mps: [2, 0.5]", "intruder_speed_mps: expected (low, high) with 0 <= low <= "
                                          "high, m/s, got (2.0, 0.5)"),
         # before: "ValueError: a cannot be empty unless no samples are taken" from rng.choice
         ("crossing_angles_deg: []\n  kind_weights: {crossing: 1}",
-         "(root): Value error, crossing_angles_deg is empty but kind_weights gives crossing the weight 1: list at "
+         "(root): crossing_angles_deg is empty but kind_weights gives crossing the weight 1: list at "
          "least one angle, or weight crossing 0"),
         # before: accepted, and a battery that drew no crossing ran; one that did crashed
         ("crossing_angles_deg: []", "crossing_angles_deg is empty but kind_weights gives crossing the weight 0.3"),
         # before: one line that named neither field, after config.yaml was written
-        ("kind_weights: {head_on: -1}", "kind_weights: Value error, weights must be >= 0 with a positive sum, got "
+        ("kind_weights: {head_on: -1}", "kind_weights: weights must be >= 0 with a positive sum, got "
                                         "{'head_on': -1.0}"),
-        ("kind_weights: {head_on: 0, crossing: 0}", "kind_weights: Value error, weights must be >= 0 with a "
+        ("kind_weights: {head_on: 0, crossing: 0}", "kind_weights: weights must be >= 0 with a "
                                                     "positive sum"),
         # before: "unknown target 'boeing747'" from inside the battery, after config.yaml was written
-        ("target_weights: {boeing747: 1}", "target_weights: Value error, unknown target(s) ['boeing747'] (known: "
+        ("target_weights: {boeing747: 1}", "target_weights: unknown target(s) ['boeing747'] (known: "
                                            "phantom4, mavic, tello)"),
-        ("target_weights: {tello: 0}", "target_weights: Value error, weights must be >= 0 with a positive sum"),
-        ("tracker_confirm_m_of_n: [3, 2]", "tracker_confirm_m_of_n: Value error, expected (M, N) with 1 <= M <= N, "
+        ("target_weights: {tello: 0}", "target_weights: weights must be >= 0 with a positive sum"),
+        ("tracker_confirm_m_of_n: [3, 2]", "tracker_confirm_m_of_n: expected (M, N) with 1 <= M <= N, "
                                            "got (3, 2)"),
         ("altitude_m: -5", "altitude_m: Input should be greater than 0"),
         ("altitude_m: .nan", "altitude_m: must be finite, got nan"),
