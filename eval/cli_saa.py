@@ -44,6 +44,7 @@ def saa_eval(
     from tqdm import tqdm
 
     from eval import encounters as enc
+    from eval.config import SaaConfig, config_from_mapping
     from eval.config_files import read_yaml_mapping, validation_text
     from eval.jsonio import dumps_json
     from hw.errors import ConfigError
@@ -53,10 +54,19 @@ def saa_eval(
     raw = {}
     if config is not None:
         raw = read_yaml_mapping(config, "config")
-        unknown = set(raw) - {"guidance", "encounters"}
+        root = set(SaaConfig.model_fields)
+        unknown = set(raw) - root - {"encounters"}
         if unknown:
-            raise ConfigError(f"{config}: unknown section(s) {sorted(unknown)} (expected guidance, encounters)")
-    gcfg = GuidanceConfig.from_mapping(raw.get("guidance"), where=f"{config or 'defaults'}: guidance")
+            raise ConfigError(f"{config}: unknown section(s) {sorted(unknown)} (expected encounters and the root "
+                              f"configuration's {', '.join(root)})")
+    others = sorted(set(raw) - {"guidance", "encounters"})
+    if others:
+        # the root configuration (saa config show), which drives every command: checked whole, its guidance used
+        gcfg = config_from_mapping({k: v for k, v in raw.items() if k != "encounters"}, str(config)).guidance
+        console.print(f"[dim]{config}: the battery flies its own simulated vehicle and sensing: it uses the guidance "
+                      f"and encounters sections; {', '.join(others)} checked, not used[/dim]")
+    else:
+        gcfg = GuidanceConfig.from_mapping(raw.get("guidance"), where=f"{config or 'defaults'}: guidance")
     ecfg_raw = dict(raw.get("encounters") or {})
     if tracker is not None:
         ecfg_raw["tracker"] = tracker

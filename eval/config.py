@@ -201,6 +201,15 @@ def config_from_mapping(data: dict, source: str) -> SaaConfig:
     from eval.config_files import validation_text
 
     _live_only_layout(data, source)
+    if "encounters" in data:
+        # saa-eval's own section may sit in the root file too: checked here, used by saa-eval only
+        from eval.encounters import EncounterConfig
+
+        try:
+            EncounterConfig.model_validate(data["encounters"] or {})
+        except ValidationError as err:
+            raise ConfigError(f"{source}: invalid configuration: encounters: {validation_text(err)}") from err
+        data = {k: v for k, v in data.items() if k != "encounters"}
     try:
         return SaaConfig.model_validate(data)
     except ValidationError as err:

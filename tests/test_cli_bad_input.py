@@ -755,3 +755,24 @@ def test_os_errors_and_ctrl_c_are_one_line(tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit) as exc:
         eval.cli.main()
     assert exc.value.code == 130 and capsys.readouterr().err == "saa: interrupted\n"
+
+
+def test_one_root_config_file_drives_config_show_and_saa_eval(tmp_path, monkeypatch, capsys):
+    # before: saa-eval refused the file `saa config show` writes ("unknown section(s) ['live', 'nav', ...]"), and the
+    # root config refused an encounters section
+    code, root, err = run_saa(monkeypatch, capsys, "config", "show")
+    assert code in (0, None), err
+    cfg = tmp_path / "all.yaml"
+    cfg.write_text(root + "encounters:\n  own_speed_mps: [1.0, 2.0]\n")
+    code, out, err = run_saa(monkeypatch, capsys, "config", "show", "--config", cfg)
+    assert code in (0, None) and out == root, err
+    code, out, err = run_saa(monkeypatch, capsys, "saa-eval", "--encounters", "1", "--workers", "1", "--examples", "0",
+                             "--config", cfg, "--out", tmp_path / "run")
+    assert code in (0, None), err
+    assert "uses the guidance and encounters sections; live, nav, perception, rig, tracker checked, not used" in (
+        " ".join(out.split()))
+    assert (tmp_path / "run" / "metrics.json").is_file()
+    cfg.write_text(root + "encounters:\n  own_speed_mps: [3.0, 1.0]\n")  # the section is checked by both
+    assert one_error(monkeypatch, capsys, "config", "show", "--config", cfg).endswith(
+        "invalid configuration: encounters: own_speed_mps: expected (low, high) with 0 < low <= high, m/s, got "
+        "(3.0, 1.0)")
