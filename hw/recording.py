@@ -117,7 +117,7 @@ def with_next(items: Iterable[T], n: int) -> Iterator[tuple[T, list[T]]]:
         window.pop(0)
 
 
-STAMP_GLITCH_GAP_NS = 1_000_000_000  # a step ahead longer than this must be confirmed by the next items
+STAMP_GLITCH_GAP_NS = 1_000_000_000  # a step (either way) longer than this must be confirmed by the next items
 STAMP_GLITCH_END_GAP_NS = 600_000_000_000  # the first and last items: a step of more than this from the rest
 STAMP_GLITCH_VOTES = 4  # items after each one that vote on its stamp
 
@@ -140,22 +140,26 @@ def drop_stamp_glitches(
     judged by the next ``votes``: one more than ``gap_ns`` ahead of the last kept stamp is dropped when most of them
     are more than ``gap_ns`` before it, one more than ``gap_ns`` behind when most of them are more than ``gap_ns``
     after it (a real gap in the stream is kept: the next items carry on from it; so is a clock that steps back for
-    good, left to the caller's ordering). The first item is dropped when most of
-    the next ones are more than ``gap_ns`` before it, or more than ``end_gap_ns`` after it; the last one when it is
-    more than ``end_gap_ns`` after the one before, or more than ``gap_ns`` before it.
+    good, left to the caller's ordering). The first item is dropped when most of the next ones are more than
+    ``gap_ns`` before it, or more than ``end_gap_ns`` after it; the last one when it is more than ``end_gap_ns``
+    after the one before, or more than ``gap_ns`` before it.
     """
     last: int | None = None
+    def most_before(nxt, lim: int) -> bool:
+        return 2 * sum(a < lim for a, _ in nxt) > len(nxt)
+
+    def most_after(nxt, lim: int) -> bool:
+        return 2 * sum(a > lim for a, _ in nxt) > len(nxt)
+
     for (t, item), nxt in with_next(((int(stamp_of(it)), it) for it in items), votes):
-        after = [a for a, _ in nxt]
-        if last is None:
-            glitch = bool(after) and (2 * sum(a < t - gap_ns for a in after) > len(after)
-                                      or 2 * sum(a > t + end_gap_ns for a in after) > len(after))
-        elif t - last > gap_ns:  # ahead: a glitch when the next ones are back before it
-            glitch = 2 * sum(a < t - gap_ns for a in after) > len(after) if after else t - last > end_gap_ns
-        elif last - t > gap_ns:  # behind: a glitch when the next ones do not carry on from it
-            glitch = 2 * sum(a > t + gap_ns for a in after) > len(after) if after else True
-        else:
+        if last is not None and abs(t - last) <= gap_ns:  # the common case: nothing to vote on
             glitch = False
+        elif last is None:
+            glitch = bool(nxt) and (most_before(nxt, t - gap_ns) or most_after(nxt, t + end_gap_ns))
+        elif t > last:  # ahead: a glitch when the next ones are back before it
+            glitch = most_before(nxt, t - gap_ns) if nxt else t - last > end_gap_ns
+        else:  # behind: a glitch when the next ones do not carry on from it
+            glitch = most_after(nxt, t + gap_ns) if nxt else True
         if glitch:
             skipped.skip(stream, f"{what} with a stamp far off their neighbours")
         else:
