@@ -39,11 +39,41 @@ def _exists(path) -> Path:
     return p
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _check_png(p: Path, data: bytes) -> None:
+    """A PNG's chunks are walked and their CRCs checked before OpenCV sees the file: libpng would print its own
+    "libpng error" line to stderr before ours, and say less (not where, nor that the file is cut short)."""
+    import zlib
+
+    at = len(_PNG_SIGNATURE)
+    while True:
+        if at + 8 > len(data):
+            raise ReaderError(f"{p}: PNG cut short at byte {len(data)} (no IEND chunk)")
+        n = int.from_bytes(data[at:at + 4], "big")
+        kind = data[at + 4:at + 8].decode("latin-1")
+        end = at + 12 + n
+        if end > len(data):
+            raise ReaderError(f"{p}: PNG cut short at byte {len(data)}, inside its {kind} chunk at byte {at}")
+        if zlib.crc32(data[at + 4:at + 8 + n]) != int.from_bytes(data[at + 8 + n:end], "big"):
+            raise ReaderError(f"{p}: PNG chunk {kind} at byte {at} fails its CRC (the file is damaged)")
+        if kind == "IEND":
+            return
+        at = end
+
+
 def read_image(path, gray: bool = False) -> np.ndarray:
     """An image as uint8, BGR (H, W, 3) or, with ``gray``, (H, W)."""
     import cv2
 
     p = _exists(path)
+    with p.open("rb") as f:
+        head = f.read(len(_PNG_SIGNATURE))
+    if not head:
+        raise ReaderError(f"{p}: empty file (0 bytes), not an image")
+    if head == _PNG_SIGNATURE:
+        _check_png(p, p.read_bytes())
     img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
     if img is None:
         raise ReaderError(f"{p}: OpenCV cannot decode this file as an image")

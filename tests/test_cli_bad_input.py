@@ -776,3 +776,28 @@ def test_one_root_config_file_drives_config_show_and_saa_eval(tmp_path, monkeypa
     assert one_error(monkeypatch, capsys, "config", "show", "--config", cfg).endswith(
         "invalid configuration: encounters: own_speed_mps: expected (low, high) with 0 < low <= high, m/s, got "
         "(3.0, 1.0)")
+
+
+def test_damaged_png_is_one_line_without_libpng_chatter(tmp_path, capfd):
+    import cv2
+
+    from hw.camera_files import read_image
+    from hw.errors import ReaderError
+
+    img = (np.arange(64 * 48 * 3) % 251).astype(np.uint8).reshape(48, 64, 3)
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), img)
+    np.testing.assert_array_equal(read_image(good), img)
+    data = good.read_bytes()
+    (tmp_path / "cut.png").write_bytes(data[: len(data) - 30])
+    flipped = bytearray(data)
+    flipped[len(data) // 2] ^= 0xFF
+    (tmp_path / "flip.png").write_bytes(bytes(flipped))
+    (tmp_path / "empty.png").write_bytes(b"")
+    with pytest.raises(ReaderError, match=r"cut.png: PNG cut short at byte \d+, inside its IDAT chunk"):
+        read_image(tmp_path / "cut.png")
+    with pytest.raises(ReaderError, match=r"flip.png: PNG chunk IDAT at byte \d+ fails its CRC \(the file is damaged\)"):
+        read_image(tmp_path / "flip.png")
+    with pytest.raises(ReaderError, match=r"empty.png: empty file \(0 bytes\), not an image"):
+        read_image(tmp_path / "empty.png")
+    assert "libpng" not in capfd.readouterr().err  # before: "libpng error: Read Error" from OpenCV first
