@@ -446,10 +446,13 @@ def evaluate_estimate(
     if Path(estimate).suffix == ".tum" or Path(estimate).is_file():
         run.estimates["estimate"] = _read_estimate_tum(estimate, read_tum)
     else:
-        with open_recording(path, topics=[estimate]) as rec:
-            streams = rec.streams()
-        # Not every reader selects by topic (a KITTI folder yields its ground truth whatever is asked for): the
-        # estimate must be a pose stream of that name, and the only one read, or it is not the one asked for.
+        from hw.recording import StreamSelectionError
+
+        try:
+            with open_recording(path, topics=[estimate]) as rec:
+                streams = rec.streams()
+        except StreamSelectionError as err:  # a reader that selects by kind: the name is not one of its streams
+            streams = err.streams
         names = [s.name for s in streams if s.kind == "truth"]
         if estimate not in names:
             listing = ", ".join(f"{s.name} ({s.kind})" for s in streams) or "none"
@@ -457,8 +460,6 @@ def evaluate_estimate(
                 f"{path}: estimate {estimate!r} is neither a TUM file nor a pose/odometry topic of this recording "
                 f"(streams: {listing})"
             )
-        if len(names) > 1:
-            raise EvalError(f"{path}: cannot read the pose stream {estimate!r} alone from this recording")
         with open_recording(path, topics=[estimate], kinds=["truth"]) as rec:
             poses = [r for r in rec if isinstance(r, PoseStamped)]
         if len(poses) < 2:

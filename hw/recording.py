@@ -20,7 +20,7 @@ from typing import TypeVar
 from hw.errors import ReaderError
 from hw.records import CameraFrame, GnssFix, ImuSample, LidarScan, PoseStamped, Record
 
-__all__ = ["Recording", "SkipCounter", "StreamInfo", "drop_stamp_glitches", "merge_in_time", "open_recording",
+__all__ = ["Recording", "SkipCounter", "StreamInfo", "StreamSelectionError", "drop_stamp_glitches", "merge_in_time", "open_recording",
            "record_kind", "with_next"]
 
 KINDS = ("lidar", "imu", "gnss", "camera", "truth")
@@ -215,6 +215,31 @@ def merge_in_time(
         yield rec
 
 
+def _named(rec: Recording, topics: Sequence[str] | None) -> Recording:
+    """``rec`` when ``topics`` is None or names exactly its streams; else one error. Only bags select streams by
+    name: the other readers select by kind, and a name they were handed used to be ignored silently (a KITTI folder
+    asked for ``/odom`` yielded its ground truth)."""
+    if not topics:
+        return rec
+    streams = rec.streams()
+    names = [s.name for s in streams]
+    missing = [t for t in topics if t not in names]
+    if missing or set(topics) != set(names):
+        rec.close()
+        what = (f"stream(s) {', '.join(missing)} not in this recording" if missing
+                else "this reader selects its streams by kind, not by name")
+        raise StreamSelectionError(f"{rec.path}: {what} (streams: {', '.join(names) or 'none'})", streams)
+    return rec
+
+
+class StreamSelectionError(ReaderError):
+    """Streams asked for by name that a reader without name selection does not have (``streams``: what it has)."""
+
+    def __init__(self, message: str, streams: list[StreamInfo]) -> None:
+        super().__init__(message)
+        self.streams = streams
+
+
 def open_recording(
     path: str | Path,
     topics: Sequence[str] | None = None,
@@ -249,7 +274,7 @@ def open_recording(
         if is_kitti_folder(p):
             from hw.kitti import KittiRecording
 
-            return KittiRecording(p, kinds=kinds, **options)
+            return _named(KittiRecording(p, kinds=kinds, **options), topics)
         raise ReaderError(
             f"{p}: folder is neither a ROS 2 bag (metadata.yaml, *.mcap, *.db3) nor a KITTI folder "
             "(velodyne/ or oxts/ or KittiEquivBiasedImu.txt)"
@@ -261,16 +286,16 @@ def open_recording(
     if suffix in (".pcap", ".pcapng"):
         from hw.velodyne import PcapRecording
 
-        return PcapRecording(p, **options)
+        return _named(PcapRecording(p, **options), topics)
     if suffix in (".vnbin", ".vn"):
         from hw.vectornav import VectorNavRecording
 
-        return VectorNavRecording(p, kinds=kinds, **options)
+        return _named(VectorNavRecording(p, kinds=kinds, **options), topics)
     if suffix in (".txt", ".log", ".nmea", ".csv"):
         from hw.vectornav import VectorNavRecording, looks_like_vn_ascii
 
         if looks_like_vn_ascii(p):
-            return VectorNavRecording(p, kinds=kinds, **options)
+            return _named(VectorNavRecording(p, kinds=kinds, **options), topics)
         if p.stat().st_size == 0:
             raise ReaderError(f"{p}: empty file (0 bytes), no VectorNav ASCII sentences")
     raise ReaderError(

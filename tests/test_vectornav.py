@@ -432,3 +432,14 @@ def test_values_beyond_the_sensors_range_are_counted_not_used(tmp_path):
     assert "yaw/pitch/roll (999.999, 3.948, 2.132) deg out of range" in rec.errors[0]
     assert "acceleration 1e+07 m/s^2 beyond the sensor's range" in rec.errors[1]
     assert "angular rate 99 rad/s beyond the sensor's range" in rec.errors[2]
+
+
+def test_a_stream_name_a_reader_does_not_have_is_an_error_not_ignored(tmp_path):
+    # before: readers that select by kind (VectorNav, pcap, KITTI) ignored topics and yielded everything
+    from hw.recording import StreamSelectionError
+
+    path = tmp_path / "vn.csv"
+    path.write_text("t,raw\n" + "\n".join(f"{1700000000 + i * 0.025:.4f},{_sentence(YMR)}" for i in range(3)) + "\n")
+    with pytest.raises(StreamSelectionError, match=r"vn.csv: stream\(s\) /odom not in this recording \(streams: imu\)"):
+        open_recording(path, topics=["/odom"])
+    assert len(list(open_recording(path, topics=["imu"]))) == 3
