@@ -56,17 +56,33 @@ for _mod in COMMAND_MODULES:
 
 
 def main() -> None:
-    """Entry point: run the app, turning library errors into one clear line and exit code 1."""
+    """Entry point: run the app, turning usage and library errors into one clear line (exit codes 2 and 1)."""
     try:
-        app()  # standalone mode: usage errors, --help and exit codes are handled by typer itself
+        # Not standalone: typer would print a usage error as a boxed panel after two usage lines.
+        code = app(prog_name="saa", standalone_mode=False)
+    except typer.TyperException as exc:  # usage errors: a missing argument, an unknown command, a bad value
+        if type(exc).__name__ == "NoArgsIsHelpError":  # `saa` or a group alone: typer has printed the help
+            sys.exit(exc.exit_code)
+        ctx = getattr(exc, "ctx", None)
+        where = ctx.command_path if ctx is not None else "saa"
+        text = " ".join(exc.format_message().split())
+        typer.echo(f"saa: error: {text} (see '{where} --help')", err=True)
+        sys.exit(exc.exit_code)
+    except typer.Abort:  # end of input at a prompt
+        typer.echo("saa: interrupted", err=True)
+        sys.exit(130)
     except SystemExit as exc:
-        if exc.code == 130:  # typer's answer to Ctrl-C, otherwise silent
+        if exc.code == 130:
             typer.echo("saa: interrupted", err=True)
         raise
     except (SaaError, OSError) as exc:
         # OSError: a path that is a file where a folder is needed, a full disk, a port in use
         typer.echo(f"saa: error: {_os_error_text(exc) if isinstance(exc, OSError) else exc}", err=True)
         sys.exit(1)
+    code = code if isinstance(code, int) else 0  # typer.Exit(n) and Ctrl-C (130) come back as the return value
+    if code == 130:
+        typer.echo("saa: interrupted", err=True)
+    sys.exit(code)
 
 
 def _os_error_text(exc: OSError) -> str:

@@ -733,7 +733,7 @@ def test_os_errors_and_ctrl_c_are_one_line(tmp_path, monkeypatch, capsys):
         f"saa: error: --out {afile}: is a file, not a folder"
     )
 
-    def mkdir_under_a_file():
+    def mkdir_under_a_file(**kwargs):
         (afile / "x").mkdir(parents=True, exist_ok=True)  # what a command's output folder does
 
     monkeypatch.setattr(eval.cli, "app", mkdir_under_a_file)
@@ -748,13 +748,50 @@ def test_os_errors_and_ctrl_c_are_one_line(tmp_path, monkeypatch, capsys):
         "/dev/full: No space left on device"
     )
 
-    def interrupted():
-        raise SystemExit(130)  # what typer turns a KeyboardInterrupt into
+    # Ctrl-C inside a command: typer hands back 130 (not standalone), main says so
+    import typer
 
-    monkeypatch.setattr(eval.cli, "app", interrupted)
+    tiny = typer.Typer()
+
+    @tiny.command()
+    def slow() -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(eval.cli, "app", tiny)
+    monkeypatch.setattr(sys, "argv", ["saa"])
     with pytest.raises(SystemExit) as exc:
         eval.cli.main()
     assert exc.value.code == 130 and capsys.readouterr().err == "saa: interrupted\n"
+
+
+@pytest.mark.parametrize(("argv", "line"), [
+    (["track-eval"], "saa: error: Missing argument 'tracks'. (see 'saa track-eval --help')"),
+    (["nosuch"], "saa: error: No such command 'nosuch'. (see 'saa --help')"),
+    (["info", "--bogus", "x"], "saa: error: No such option: --bogus (see 'saa info --help')"),
+    (["saa-eval", "--encounters", "abc"], "saa: error: Invalid value for '--encounters': Input should be a valid "
+     "integer, unable to parse string as an integer (see 'saa saa-eval --help')"),
+])
+def test_usage_errors_are_one_line_with_exit_code_2(argv, line, monkeypatch, capsys):
+    # before: typer's two usage lines and a boxed panel (a wrapped message split across its lines)
+    import eval.cli
+
+    monkeypatch.setattr(sys, "argv", ["saa", *argv])
+    with pytest.raises(SystemExit) as exc:
+        eval.cli.main()
+    assert exc.value.code == 2
+    assert capsys.readouterr().err == line + "\n"
+
+
+def test_help_and_version_still_exit_0_and_bare_groups_print_their_help(monkeypatch, capsys):
+    import eval.cli
+
+    for argv, code, text in ((["--version"], 0, "saa 0.1.0"), (["info", "--help"], 0, "Usage"),
+                             ([], 2, "Usage"), (["calib"], 2, "Usage")):
+        monkeypatch.setattr(sys, "argv", ["saa", *argv])
+        with pytest.raises(SystemExit) as exc:
+            eval.cli.main()
+        out = capsys.readouterr()
+        assert exc.value.code == code and text in out.out and out.err == "", (argv, out)
 
 
 def test_one_root_config_file_drives_config_show_and_saa_eval(tmp_path, monkeypatch, capsys):
