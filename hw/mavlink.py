@@ -112,6 +112,9 @@ DEFAULT_STREAMS_HZ = {
 }
 
 
+_retry_sleep = time.sleep  # between refused tcp connects (a test replaces it)
+
+
 class MavlinkError(SaaError):
     """The MAVLink link could not be opened, the autopilot did not answer, or a command was refused here."""
 
@@ -631,13 +634,22 @@ class MavlinkLink:
                 socket.getaddrinfo(host, None)
             except OSError as err:
                 raise MavlinkError(f"cannot open MAVLink link {c.url}: cannot resolve host {host!r} ({err})") from err
-        try:
-            conn = mavutil.mavlink_connection(
-                c.url, baud=c.baud, source_system=c.source_system, source_component=c.source_component,
-                autoreconnect=False, robust_parsing=True, dialect="ardupilotmega",
-            )
-        except Exception as err:  # serial.SerialException, OSError, socket errors: all mean "cannot open"
-            raise MavlinkError(f"cannot open MAVLink link {c.url}: {err}") from err
+        # tcp: pymavlink would retry a refused connect 3 times itself, printing "... sleeping" each time; one
+        # attempt a call, and the same 3 retries 1 s apart here, quietly (an autopilot or SITL still starting)
+        attempts = 4 if scheme == "tcp" else 1
+        for attempt in range(attempts):
+            try:
+                conn = mavutil.mavlink_connection(
+                    c.url, baud=c.baud, source_system=c.source_system, source_component=c.source_component,
+                    autoreconnect=False, robust_parsing=True, dialect="ardupilotmega", retries=0,
+                )
+                break
+            except Exception as err:  # serial.SerialException, OSError, socket errors: all mean "cannot open"
+                if attempt + 1 < attempts and isinstance(err, ConnectionRefusedError):
+                    _retry_sleep(1.0)
+                    continue
+                tried = f" ({attempts} attempts 1 s apart)" if attempts > 1 else ""
+                raise MavlinkError(f"cannot open MAVLink link {c.url}: {err}{tried}") from err
         # MAVLink 2 on the wire from the first byte (pymavlink would otherwise start with MAVLink 1 framing)
         conn.WIRE_PROTOCOL_VERSION = "2.0"
         if key is not None:

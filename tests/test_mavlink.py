@@ -347,6 +347,36 @@ def test_link_over_tcp_and_a_serial_line(transport):
                 os.close(fd)
 
 
+def test_a_refused_tcp_link_is_retried_quietly_then_one_error(capfd, monkeypatch):
+    """pymavlink printed "[Errno 111] Connection refused sleeping" twice before the error; a server that starts
+    within the retries is reached."""
+    import hw.mavlink as hm
+
+    sleeps = []
+    monkeypatch.setattr(hm, "_retry_sleep", sleeps.append)  # the 1 s waits between attempts, not slept here
+    tport = free_tcp_port()
+    with pytest.raises(MavlinkError, match=rf"^cannot open MAVLink link tcp:127.0.0.1:{tport}: \[Errno 111\] "
+                                          r"Connection refused \(4 attempts 1 s apart\)$"):
+        MavlinkLink(MavlinkConfig(url=f"tcp:127.0.0.1:{tport}")).open()
+    assert sleeps == [1.0, 1.0, 1.0] and capfd.readouterr().out == ""
+
+    sim = None
+
+    def start_late(_s):  # the autopilot's TCP server comes up during the first wait
+        nonlocal sim
+        if sim is None:
+            sim = AutopilotSim("arducopter", 0, url=f"tcpin:127.0.0.1:{tport}").start()
+
+    monkeypatch.setattr(hm, "_retry_sleep", start_late)
+    try:
+        with MavlinkLink(MavlinkConfig(url=f"tcp:127.0.0.1:{tport}")) as link:
+            assert link.wait_autopilot(5.0).kind == "ardupilot"
+    finally:
+        if sim is not None:
+            sim.stop()
+    assert capfd.readouterr().out == ""
+
+
 def test_px4_is_detected_and_its_modes_decoded(port):
     with MavlinkLink(MavlinkConfig(url=f"udpin:127.0.0.1:{port}")) as link, AutopilotSim("px4", port) as sim:
         hb = link.wait_autopilot(5.0)
