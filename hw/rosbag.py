@@ -19,7 +19,9 @@ std_msgs/String                     json     only when its topic is asked for: :
 Bags that were never closed (a writer killed by SIGKILL, see :mod:`hw.bag_writer`) are read too: an mcap without
 its summary and footer is salvaged up to its last complete record into a temporary copy, and an sqlite3 database
 with a left-over ``-wal``/``-journal`` file is recovered by SQLite itself in a temporary copy (the original may be
-read-only). A folder without ``metadata.yaml`` is read from the storage file inside it. Where a folder's
+read-only). A truncated sqlite3 file (a copy cut short, a full disk) is salvaged page by page into a temporary copy
+(:func:`salvage_sqlite`): the missing pages, and the messages lost with them where the bag's metadata row tells, are
+counted in ``skipped``. A folder without ``metadata.yaml`` is read from the storage file inside it. Where a folder's
 ``metadata.yaml`` disagrees with its storage files (counts, types, topics), the counts of what is read come from the
 storage and ``RosbagRecording.notes`` says what disagrees; topics that are not read are listed by ``unread_topics``.
 
@@ -204,6 +206,190 @@ def recover_sqlite(path: Path, out_dir: Path) -> Path:
     return out
 
 
+def _sqlite_missing_pages(path: Path) -> int:
+    """Pages an sqlite3 file's header says it has that are not in the file (0: complete, or nothing to tell by)."""
+    with path.open("rb") as f:
+        head = f.read(100)
+    if len(head) < 100 or head[:16] != b"SQLite format 3\x00":
+        return 0  # the magic check names what it is
+    (page_size,) = struct.unpack_from(">H", head, 16)
+    page_size = 65536 if page_size == 1 else page_size
+    (n_pages,) = struct.unpack_from(">I", head, 28)
+    # the header's page count holds only when its "version valid for" matches the change counter
+    if page_size < 512 or head[24:28] != head[92:96]:
+        return 0
+    return max(0, n_pages - path.stat().st_size // page_size)
+
+
+def _varint(buf: bytes, pos: int) -> tuple[int, int]:
+    """An sqlite3 varint at ``pos``: (value, position after it)."""
+    v = 0
+    for i in range(8):
+        b = buf[pos + i]
+        v = (v << 7) | (b & 0x7F)
+        if b < 0x80:
+            return v, pos + i + 1
+    return (v << 8) | buf[pos + 8], pos + 9
+
+
+_INT_WIDTHS = {1: 1, 2: 2, 3: 3, 4: 4, 5: 6, 6: 8, 8: 0, 9: 0}  # sqlite3 record serial type -> integer bytes
+
+
+def _leaf_messages(data, page_size: int, reserved: int) -> Iterator[tuple[int, int, int, bytes]]:
+    """(id, topic_id, timestamp, data) of every rosbag2 ``messages`` row stored on a table leaf page of ``data``
+    (whole pages of an sqlite3 file), read from the pages themselves: a row whose page SQLite cannot reach any more
+    (an interior page of the tree was cut off) is found here. A row is taken only when it has the messages table's
+    shape (rowid alias, two integers, a blob) and its payload, overflow pages included, is complete."""
+    usable = page_size - reserved
+    n_pages = len(data) // page_size
+    max_local = usable - 35
+    min_local = (usable - 12) * 32 // 255 - 23
+    for page in range(n_pages):
+        base = page * page_size
+        hdr = base + (100 if page == 0 else 0)
+        if data[hdr] != 0x0D:
+            continue
+        (n_cells,) = struct.unpack_from(">H", data, hdr + 3)
+        for c in range(n_cells):
+            try:
+                (off,) = struct.unpack_from(">H", data, hdr + 8 + 2 * c)
+                pos = base + off
+                size, pos = _varint(data, pos)
+                rowid, pos = _varint(data, pos)
+                if size <= max_local:
+                    payload = data[pos: pos + size]
+                else:
+                    k = min_local + (size - min_local) % (usable - 4)
+                    local = k if k <= max_local else min_local
+                    parts = [data[pos: pos + local]]
+                    (nxt,) = struct.unpack_from(">I", data, pos + local)
+                    got, hops = local, 0
+                    while got < size and 0 < nxt <= n_pages and hops < n_pages:
+                        o = (nxt - 1) * page_size
+                        take = min(usable - 4, size - got)
+                        parts.append(data[o + 4: o + 4 + take])
+                        got += take
+                        (nxt,) = struct.unpack_from(">I", data, o)
+                        hops += 1
+                    payload = b"".join(parts)
+                if len(payload) != size:
+                    continue  # an overflow page past the cut
+                hsize, q = _varint(payload, 0)
+                types = []
+                while q < hsize and len(types) < 5:
+                    t, q = _varint(payload, q)
+                    types.append(t)
+                if len(types) != 4 or types[0] != 0 or not all(t in _INT_WIDTHS for t in types[1:3]) \
+                        or types[3] < 12 or types[3] % 2:
+                    continue
+                q = hsize
+                ints = []
+                for t in types[1:3]:  # serial types 8 and 9 are the constants 0 and 1, with no bytes
+                    w = _INT_WIDTHS[t]
+                    ints.append(int.from_bytes(payload[q: q + w], "big", signed=True) if w else t - 8)
+                    q += w
+                blob = payload[q: q + (types[3] - 12) // 2]
+                if len(blob) == (types[3] - 12) // 2:
+                    yield rowid, ints[0], ints[1], blob
+            except (IndexError, struct.error):
+                continue  # a cell pointer into garbage
+
+
+def salvage_sqlite(path: Path, out_dir: Path) -> tuple[Path, int, int | None]:
+    """Copy what a truncated sqlite3 bag still holds into a complete database in ``out_dir``.
+
+    SQLite refuses the whole file ("database disk image is malformed") when its header counts pages the file does
+    not have. The complete pages are copied with the header's count made to match, the small tables (topics,
+    schema, metadata) are copied whole, and every message whose page (and overflow pages) survived: through SQLite
+    up to the first one on a missing page, then from the leaf pages themselves (:func:`_leaf_messages`), since a cut
+    interior page hides leaves that are still there. Messages stream through in batches (the file is mapped, not
+    read into memory). Returns (path of the copy, messages copied, messages the bag's own metadata row says it held,
+    or None).
+    """
+    import mmap
+
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        head = f.read(100)
+    (page_size,) = struct.unpack_from(">H", head, 16)
+    page_size = 65536 if page_size == 1 else page_size
+    n_have = size // page_size
+    if n_have < 1:
+        raise ReaderError(f"{path}: sqlite3 bag cut short inside its first page ({size} bytes)")
+    raw = out_dir / ("raw-" + path.name)
+    shutil.copyfile(path, raw)
+    with raw.open("r+b") as f:
+        f.truncate(n_have * page_size)
+        f.seek(28)
+        f.write(struct.pack(">I", n_have))
+    out = out_dir / path.name
+    total = None
+    n_messages = 0
+    try:
+        src = sqlite3.connect(f"file:{raw}?mode=ro", uri=True)
+        dst = sqlite3.connect(str(out))
+        try:
+            objects = src.execute(
+                "SELECT type, name, sql FROM sqlite_master WHERE sql IS NOT NULL AND name NOT LIKE 'sqlite_%'"
+            ).fetchall()
+            tables = [n for t, n, _ in objects if t == "table"]
+            if "messages" not in tables:
+                raise ReaderError(f"{path}: truncated sqlite3 bag has no messages table left")
+            for t, _, sql in objects:
+                if t == "table":
+                    dst.execute(sql)
+            seen: set[int] = set()
+            for name in tables:
+                cols = len(src.execute(f'SELECT * FROM "{name}" LIMIT 0').description)
+                insert = f'INSERT INTO "{name}" VALUES ({", ".join("?" * cols)})'
+                if name != "messages":
+                    dst.executemany(insert, src.execute(f'SELECT * FROM "{name}"').fetchall())
+                    continue
+                batch: list = []
+
+                def keep(row, batch=batch, insert=insert) -> None:
+                    nonlocal n_messages
+                    seen.add(row[0])
+                    batch.append(row)
+                    n_messages += 1
+                    if len(batch) >= 256:
+                        dst.executemany(insert, batch)
+                        batch.clear()
+
+                try:
+                    for row in src.execute("SELECT * FROM messages"):  # one by one: all before a missing page
+                        keep(row)
+                except sqlite3.DatabaseError:
+                    pass  # the first message on a missing page
+                # the rows on pages the tree no longer reaches (a cut interior page), from the pages themselves
+                topics = {r[0] for r in src.execute("SELECT id FROM topics")}
+                with raw.open("rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as pages:
+                    for row in _leaf_messages(pages, page_size, pages[20]):
+                        if row[0] not in seen and row[1] in topics:
+                            keep(row)
+                dst.executemany(insert, batch)
+            for t, _, sql in objects:
+                if t == "index":
+                    dst.execute(sql)
+            dst.commit()
+            if "metadata" in tables:  # a closed bag's own metadata row (rosbag2 version >= 8) says how many it held
+                import yaml
+
+                try:
+                    total = int(yaml.safe_load(src.execute("SELECT metadata FROM metadata").fetchone()[0])
+                                ["message_count"])
+                except (yaml.YAMLError, sqlite3.DatabaseError, TypeError, KeyError, ValueError, IndexError):
+                    total = None
+        finally:
+            src.close()
+            dst.close()
+    except sqlite3.DatabaseError as err:
+        raise ReaderError(f"{path}: truncated sqlite3 bag cannot be salvaged: {err}") from err
+    finally:
+        raw.unlink(missing_ok=True)
+    return out, n_messages, total
+
+
 @contextlib.contextmanager
 def _mcap_bad_chunks_skipped(on_bad):
     """While active, an indexed mcap read through rosbags skips (and reports to ``on_bad(chunk, n_messages)``) a chunk
@@ -346,7 +532,8 @@ class RosbagRecording(Recording):
             if (p / "metadata.yaml").exists():
                 files = [f for f in sorted(p.iterdir()) if f.suffix in (".mcap", ".db3")]
                 needs_fix = any(
-                    (f.suffix == ".mcap" and not _mcap_has_footer(f)) or (f.suffix == ".db3" and self._has_sidecar(f))
+                    (f.suffix == ".mcap" and not _mcap_has_footer(f))
+                    or (f.suffix == ".db3" and (self._has_sidecar(f) or _sqlite_missing_pages(f) > 0))
                     for f in files
                 )
                 if not needs_fix:
@@ -377,6 +564,13 @@ class RosbagRecording(Recording):
         if p.suffix == ".db3" and self._has_sidecar(p):
             self._tmp = tempfile.TemporaryDirectory(prefix="saa-db3-")
             return recover_sqlite(p, Path(self._tmp.name))
+        if p.suffix == ".db3" and (missing := _sqlite_missing_pages(p)):
+            self._tmp = tempfile.TemporaryDirectory(prefix="saa-db3-")
+            fixed, copied, total = salvage_sqlite(p, Path(self._tmp.name))
+            self.skipped.skip(p.name, "pages missing from a truncated sqlite3 bag", missing)
+            if total is not None and total > copied:
+                self.skipped.skip(p.name, "messages lost with those pages (the bag's metadata count)", total - copied)
+            return fixed
         return p
 
     def _check_magic(self, storage: Path) -> None:

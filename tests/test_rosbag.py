@@ -447,6 +447,47 @@ def test_unclosed_and_truncated_mcap_is_salvaged_up_to_last_complete_chunk(tmp_p
         salvage_mcap(bad, tmp_path)
 
 
+@pytest.mark.parametrize("cut", [0.97, 0.6, 0.15])
+def test_truncated_sqlite3_bag_is_salvaged_page_by_page(tmp_path, cut):
+    """SQLite refused a cut .db3 whole ("database disk image is malformed"); now every message whose pages survived is
+    read (scans with overflow pages too, also the ones the tree no longer reaches), and the loss is counted."""
+    from hw.bag_writer import BagWriter
+
+    path = tmp_path / "b"
+    rng = np.random.default_rng(0)
+    written = {}
+    with BagWriter(path, storage="sqlite3") as w:
+        for i in range(2000):
+            t = T0 + i * 5_000_000
+            w.write("/imu", ImuSample(t, np.zeros(3), np.array([i / 100.0, 0.0, 0.0])))
+            written[("imu", t)] = i
+            if i % 100 == 50:  # a 3000-point scan: ~50 kB, most of it on overflow pages
+                pts = rng.uniform(-20, 20, (3000, 3))
+                w.write("/scan", LidarScan(t, pts, np.arange(3000, dtype=np.int64), np.zeros(3000, np.float32),
+                                           np.zeros(3000, np.uint16)))
+                written[("scan", t)] = pts
+    db = path / "b.db3"
+    full = db.read_bytes()
+    db.write_bytes(full[: int(len(full) * cut)])
+    for target in (path, db):  # the folder (its metadata.yaml still there) and the file alone
+        with open_recording(target) as rec:
+            got = list(rec)
+            skipped = dict(rec.skipped)
+        for r in got:
+            if isinstance(r, LidarScan):
+                np.testing.assert_allclose(r.points_xyz, written[("scan", r.t_ns)], atol=1e-5)
+            else:
+                assert round(r.gyro_radps[0] * 100) == written[("imu", r.t_ns)]
+        assert [r.t_ns for r in got] == sorted(r.t_ns for r in got)
+        lost = skipped[("b.db3", "messages lost with those pages (the bag's metadata count)")]
+        assert len(got) + lost == 2020 and skipped[("b.db3", "pages missing from a truncated sqlite3 bag")] > 0
+        # what survives is about the part of the file that is left (the messages are spread evenly over it)
+        assert len(got) >= 2020 * cut - 80, (cut, len(got))
+    with pytest.raises(ReaderError, match=r"b.db3: sqlite3 bag cut short inside its first page \(100 bytes\)"):
+        db.write_bytes(full[:100])
+        open_recording(db)
+
+
 def test_folder_without_storage_is_an_error(tmp_path):
     d = tmp_path / "bag"
     d.mkdir()
