@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import re
 import socket
+import sys
 import threading
 from collections.abc import Callable, Sequence
 
@@ -41,6 +45,36 @@ def _host_port(address: str) -> tuple[str, int]:
     return host, int(port)
 
 
+# Ray's C++ core logs in glog's form straight to file descriptor 2: "[2026-12-25 03:34:13,753 W 3046 3051] ..."
+_RAY_LOG_LINE = re.compile(rb"^\[\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d+ [DIWEF] \d+ \d+\] ")
+
+
+@contextlib.contextmanager
+def _ray_log_lines_held():
+    """While connecting, hold what is written to stderr (file descriptor 2, where Ray's C++ core writes its
+    "Failed to connect to GCS ... within 5 seconds" lines). Afterwards everything held is written out, except Ray's
+    own log lines when the connection failed (the one error line says why). Yields a dict; set "connected"."""
+    import tempfile
+
+    sys.stderr.flush()
+    held = {"connected": True}
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as buf:
+        os.dup2(buf.fileno(), 2)
+        try:
+            yield held
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            buf.seek(0)
+            lines = buf.read().splitlines(keepends=True)
+            keep = lines if held["connected"] else [ln for ln in lines if not _RAY_LOG_LINE.match(ln)]
+            if keep:
+                sys.stderr.flush()
+                os.write(2, b"".join(keep))
+
+
 def connect_ray(address: str, timeout_s: float = RAY_CONNECT_TIMEOUT_S) -> bool:
     """Join the running Ray cluster at ``address`` ("auto", "HOST:PORT" of its GCS or "ray://HOST:PORT"), or raise
     :class:`RayUnavailable` naming the address within about ``timeout_s``.
@@ -69,8 +103,10 @@ def connect_ray(address: str, timeout_s: float = RAY_CONNECT_TIMEOUT_S) -> bool:
             outcome["error"] = err
 
     helper = threading.Thread(target=join, name="ray-connect", daemon=True)
-    helper.start()
-    helper.join(timeout_s)
+    with _ray_log_lines_held() as held:
+        helper.start()
+        helper.join(timeout_s)
+        held["connected"] = not helper.is_alive() and "error" not in outcome
     if helper.is_alive():
         raise RayUnavailable(f"cannot reach Ray at {address!r}: no Ray cluster answered within {timeout_s:g} s")
     if "error" in outcome:

@@ -4,6 +4,7 @@ detection model, tracker and ArduCopter model, the saa-eval command and its outp
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -585,7 +586,7 @@ def _closed_port() -> int:
         return s.getsockname()[1]
 
 
-def test_a_ray_address_that_does_not_answer_fails_in_bounded_time(monkeypatch):
+def test_a_ray_address_that_does_not_answer_fails_in_bounded_time(monkeypatch, capfd):
     # before: ray.init retried for minutes (past 60 s in the audit) on an address with no cluster
     import socket
     import sys
@@ -603,7 +604,13 @@ def test_a_ray_address_that_does_not_answer_fails_in_bounded_time(monkeypatch):
         connect_ray("head:x")
     # something listens but never answers as Ray: a stand-in ray.init that blocks, as the real one does there
     release = threading.Event()
-    fake = types.SimpleNamespace(is_initialized=lambda: False, init=lambda **kw: release.wait(30))
+    glog = b"[2026-12-25 03:34:13,753 W 3046 3051] rpc_client.h:153: Failed to connect to GCS at address x within 5 s\n"
+
+    def blocks(**kw):  # Ray's C++ core writes its retries to file descriptor 2 while it blocks
+        os.write(2, glog + b"something else on stderr\n")
+        release.wait(30)
+
+    fake = types.SimpleNamespace(is_initialized=lambda: False, init=blocks)
     monkeypatch.setitem(sys.modules, "ray", fake)
     with socket.socket() as srv:
         srv.bind(("127.0.0.1", 0))
@@ -613,6 +620,10 @@ def test_a_ray_address_that_does_not_answer_fails_in_bounded_time(monkeypatch):
                                                  r"0.3 s$"):
             connect_ray(addr, timeout_s=0.3)
     release.set()
+    # before: Ray's "Failed to connect to GCS" lines came first; now only the error (other output is kept)
+    assert capfd.readouterr().err == "something else on stderr\n"
+    fake.init = lambda **kw: os.write(2, glog)  # a cluster that answers: its log lines are not held back
+    assert connect_ray("auto") is True and capfd.readouterr().err == glog.decode()
     # a stand-in that fails at once: its error, on one line
     fake.init = lambda **kw: (_ for _ in ()).throw(ConnectionError("Could not find any running Ray\ninstance."))
     with pytest.raises(RayUnavailable, match=r"^cannot reach Ray at 'auto': Could not find any running Ray instance.$"):
