@@ -617,6 +617,9 @@ class MavlinkLink:
         self.mode_changes: list[tuple[int, str | None, str]] = []
         self.n_setpoints = 0
         self.rejected_signatures = 0
+        # a tcp link the autopilot side closed: why, while it is down (reconnected quietly, once a second)
+        self.lost: str | None = None
+        self._reconnect_at_ns = 0
 
     # ------------------------------------------------------------------ life cycle
     def open(self) -> MavlinkLink:
@@ -660,8 +663,40 @@ class MavlinkLink:
 
             conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=_refuse_unsigned,
                                link_id=c.signing_link_id)
+        if scheme == "tcp":
+            self._watch_tcp(conn)
         self._conn = conn
         return self
+
+    def _watch_tcp(self, conn) -> None:
+        """pymavlink prints "EOF on TCP socket" / "Connection reset ..." on every read of a closed tcp link, and its
+        socket then stays readable (the live loop's select() would spin). Instead: close the socket, note why, and
+        let :meth:`poll` reconnect once a second. The heartbeat goes stale meanwhile, which the supervisor treats
+        as a lost autopilot (it stops commanding for good)."""
+
+        def lost(why: str) -> None:
+            self.lost = why
+            if conn.port is not None:
+                conn.port.close()
+                conn.port = None
+            self._reconnect_at_ns = self.clock_ns() + 1_000_000_000
+
+        conn.handle_eof = lambda: lost("closed by the other end")
+        conn.handle_disconnect = lambda: lost("reset by the other end")
+
+    def _reconnect(self) -> bool:
+        """One quiet attempt to reopen a lost tcp link, at most once a second; True when it is up again."""
+        now = self.clock_ns()
+        if now < self._reconnect_at_ns:
+            return False
+        self._reconnect_at_ns = now + 1_000_000_000
+        try:
+            self._conn.do_connect()
+        except OSError:
+            self._conn.port = None
+            return False
+        self.lost = None
+        return True
 
     def close(self) -> None:
         if self._conn is not None:
@@ -706,13 +741,17 @@ class MavlinkLink:
         """Read every message waiting (at most ``max_messages``), update the state, return the decoded records."""
         out: list[Telemetry] = []
         conn = self.conn
+        if self.lost is not None and not self._reconnect():
+            return out
         was_pinned = self.decoder.pinned
         for _ in range(max_messages):
             try:
                 msg = conn.recv_msg()
             except (OSError, ConnectionError) as err:
+                if self.lost is not None:  # a tcp reset, noted: reconnecting
+                    break
                 raise MavlinkError(f"MAVLink link {self.config.url}: receive failed: {err}") from err
-            if msg is None:
+            if msg is None or self.lost is not None:
                 break
             t_ns = self.clock_ns()
             rec = self.decoder.decode(msg, t_ns)

@@ -377,6 +377,29 @@ def test_a_refused_tcp_link_is_retried_quietly_then_one_error(capfd, monkeypatch
     assert capfd.readouterr().out == ""
 
 
+def test_a_tcp_link_closed_by_the_autopilot_goes_quiet_and_reconnects(capfd):
+    """pymavlink printed "EOF on TCP socket" and "Connection reset or closed by peer" on every poll (20 lines a
+    second at the live loop's rate) and its socket stayed readable, so select() would spin."""
+    tport = free_tcp_port()
+    sim = AutopilotSim("arducopter", 0, url=f"tcpin:127.0.0.1:{tport}").start()
+    with MavlinkLink(MavlinkConfig(url=f"tcp:127.0.0.1:{tport}")) as link:
+        link.wait_autopilot(5.0)
+        sim.stop()
+        for _ in range(20):
+            link.poll()
+            link.send_velocity([0.0, 0.0, 0.0], 0.0)  # dropped while the link is down, without an error
+            time.sleep(0.02)
+        assert link.lost in ("closed by the other end", "reset by the other end") and link.fileno() is None
+        hb = link.last_heartbeat_ns
+        sim = AutopilotSim("arducopter", 0, url=f"tcpin:127.0.0.1:{tport}").start()  # the server is back
+        try:
+            assert _until(link, lambda: link.lost is None and link.last_heartbeat_ns > hb, timeout_s=5.0)
+            assert link.fileno() is not None
+        finally:
+            sim.stop()
+    assert capfd.readouterr().out == ""
+
+
 def test_px4_is_detected_and_its_modes_decoded(port):
     with MavlinkLink(MavlinkConfig(url=f"udpin:127.0.0.1:{port}")) as link, AutopilotSim("px4", port) as sim:
         hb = link.wait_autopilot(5.0)
