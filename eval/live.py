@@ -497,6 +497,7 @@ class LiveApp:
         self._camera_counts_base: dict = {}  # ... at the start of this session (the report counts the session's)
         self.last_decision = None
         self.last_guidance = None
+        self._link_lost: str | None = None
         self.errors: list[str] = []
 
     # ----------------------------------------------------------------------------------------------- life cycle
@@ -754,6 +755,14 @@ class LiveApp:
             mission = CubicSplineTrajectory([0.0, 1e6], [origin, origin], [np.zeros(3), np.zeros(3)])
         self.guidance = Guidance(mission, g)
 
+    def _watch_link(self, now: int) -> None:
+        """An event when a tcp autopilot link is closed by the other end, and when it is back
+        (:attr:`hw.mavlink.MavlinkLink.lost`); the heartbeat timeout meanwhile stops commanding, as on any link."""
+        lost = getattr(self.link, "lost", None)
+        if lost != self._link_lost:
+            self._event(now, f"autopilot link {lost}: reconnecting" if lost else "autopilot link reconnected")
+            self._link_lost = lost
+
     def _event(self, t_ns: int, text: str) -> None:
         self.report.events.append((t_ns, text))
         self._rec_json("events", t_ns, {"t_ns": t_ns, "event": text})
@@ -953,6 +962,7 @@ class LiveApp:
         self.last_guidance = g_out
         healthy, why = self._nav_health(now)
         link = self.link
+        self._watch_link(now)
         x = SupervisorInputs(
             t_ns=now, lidar_last_ns=self.lidar_last_ns, imu_last_ns=self.imu_last_ns, nav_healthy=healthy,
             autopilot_kind=link.kind, autopilot_mode=link.mode, armed=link.armed,

@@ -223,3 +223,22 @@ def test_replay_options_are_checked_before_anything_is_sent(tmp_path, monkeypatc
     rec = tmp_path / "r.pcap"
     rec.write_bytes(b"")  # never opened: the options fail first
     assert one_error(monkeypatch, capsys, "replay", rec, "--to-live", *args) == f"saa: error: {message}"
+
+
+def test_a_tcp_autopilot_link_closed_and_back_is_an_event_each_way():
+    import types
+
+    from eval.live import LiveApp
+
+    app = LiveApp.__new__(LiveApp)  # only the link watch: the link's own behaviour is in tests/test_mavlink.py
+    app._link_lost = None
+    app.link = types.SimpleNamespace(lost=None)
+    seen = []
+    app._event = lambda t, text: seen.append((t, text))
+    app._watch_link(1)
+    app.link.lost = "closed by the other end"
+    app._watch_link(2)
+    app._watch_link(3)  # still down: once
+    app.link.lost = None
+    app._watch_link(4)
+    assert seen == [(2, "autopilot link closed by the other end: reconnecting"), (4, "autopilot link reconnected")]
