@@ -56,7 +56,8 @@ class PipelineConfig(_Strict):
     nav_mode: Literal["fused", "lidar_only"] = "fused"
     perception: bool = True
     mission_waypoints_m: list[tuple[float, float, float]] | None = Field(
-        None, description="world-ENU waypoints relative to the start (m); None: hold station where started"
+        None, description="world-ENU waypoints relative to where the companion takes control (m), flown from then; "
+        "None: hold station there"
     )
     nav_max_age_s: float = Field(0.5, gt=0.0, description="an older navigation estimate is unhealthy")
     imu_output_hz: float = Field(50.0, gt=0.0, description="IMU-rate states sent back by the localizer")

@@ -477,7 +477,7 @@ class LiveApp:
         self.guidance = None
         self.supervisor = None
         self.nav_latest = None  # NavStateEstimate
-        self.nav_origin = None  # position at the first nav state (the mission is relative to it)
+        self.nav_origin = None  # position where the companion took control (the mission is relative to it)
         self.tracks = None
         self.tracks_t_ns: int | None = None
         self.lidar_last_ns: int | None = None
@@ -670,7 +670,7 @@ class LiveApp:
         self._camera_counts_base = dict(self._camera_worker_counts)
         self.supervisor = Supervisor(self.cfg.live.supervisor)
         self.guidance = None
-        self.nav_origin = None if self.nav_latest is None else np.array(self.nav_latest.position_m, dtype=float)
+        self.nav_origin = None  # set when the supervisor first has control (the mission is relative to it)
         if self.link.heartbeat is None:
             hb = self.link.wait_autopilot(self.cfg.live.connect_timeout_s)
             self._event(self.clock_ns(), f"autopilot {hb.kind} system {hb.sysid} component {hb.compid}, mode "
@@ -895,8 +895,6 @@ class LiveApp:
                     for s in states:
                         if self.nav_latest is None or s.t_ns >= self.nav_latest.t_ns:
                             self.nav_latest = s
-                        if self.nav_origin is None:
-                            self.nav_origin = np.array(s.position_m, dtype=float)
                         if s.kind == "scan":
                             self.report.n_nav_states += 1
                             self._rec_json("nav", s.t_ns, {
@@ -943,10 +941,15 @@ class LiveApp:
 
     def _control(self, now: int) -> None:
         from saa_guidance.guidance import GuidanceError, NavState
-        from saa_guidance.supervisor import Action, SupervisorInputs
+        from saa_guidance.supervisor import Action, SupervisorInputs, SupervisorState
 
-        if self.guidance is None and self.nav_origin is not None:
+        if self.guidance is None and self.supervisor.state == SupervisorState.ACTIVE and self.nav_latest is not None:
+            # The mission starts where and when the companion has control: anchored at the first navigation state
+            # it was made from a session started on the ground (before take-off), and its clock ran while engaging.
+            self.nav_origin = np.array(self.nav_latest.position_m, dtype=float)
             self._make_mission(self.nav_origin)
+            self._event(now, "mission started at the position where the companion took control: "
+                        + ", ".join(f"{c:.2f}" for c in self.nav_origin) + " m (world ENU)")
         g_out = None
         s = self.nav_latest
         if self.guidance is not None:
@@ -969,6 +972,7 @@ class LiveApp:
             heartbeat_last_ns=link.last_heartbeat_ns,
             setpoint_enu_mps=None if g_out is None else g_out.velocity_enu_mps,
             yaw_rate_radps=0.0 if g_out is None else g_out.yaw_rate_radps, nav_reason=why,
+            landed_state=getattr(link, "landed_state", None),
         )
         d = self.supervisor.step(x)
         self.last_decision = d

@@ -46,6 +46,7 @@ __all__ = [
     "CommandAck",
     "GlobalPositionTelemetry",
     "HeartbeatTelemetry",
+    "LandedStateTelemetry",
     "LocalPositionTelemetry",
     "MavlinkConfig",
     "MavlinkError",
@@ -290,7 +291,20 @@ class CommandAck:
         return self.result == 0
 
 
-Telemetry = HeartbeatTelemetry | AttitudeTelemetry | LocalPositionTelemetry | GlobalPositionTelemetry | CommandAck
+# MAV_LANDED_STATE, as EXTENDED_SYS_STATE.landed_state reports it
+LANDED_STATES = {0: "undefined", 1: "on_ground", 2: "in_air", 3: "takeoff", 4: "landing"}
+
+
+@dataclass(frozen=True, slots=True)
+class LandedStateTelemetry:
+    """EXTENDED_SYS_STATE's landed state: "on_ground", "in_air", "takeoff", "landing" or "undefined"."""
+
+    t_ns: int
+    landed_state: str
+
+
+Telemetry = (HeartbeatTelemetry | AttitudeTelemetry | LocalPositionTelemetry | GlobalPositionTelemetry | CommandAck
+             | LandedStateTelemetry)
 
 
 class TelemetryDecoder:
@@ -356,6 +370,8 @@ class TelemetryDecoder:
             )
         if mtype == "COMMAND_ACK":
             return CommandAck(t_ns, int(msg.command), int(msg.result))
+        if mtype == "EXTENDED_SYS_STATE":
+            return LandedStateTelemetry(t_ns, LANDED_STATES.get(int(msg.landed_state), "undefined"))
         return None
 
 
@@ -613,6 +629,8 @@ class MavlinkLink:
         self.attitude: AttitudeTelemetry | None = None
         self.local_position: LocalPositionTelemetry | None = None
         self.global_position: GlobalPositionTelemetry | None = None
+        # EXTENDED_SYS_STATE: "on_ground", "in_air", "takeoff" or "landing"; None until the autopilot says
+        self.landed_state: str | None = None
         self.acks: dict[int, CommandAck] = {}
         self.mode_changes: list[tuple[int, str | None, str]] = []
         self.n_setpoints = 0
@@ -783,6 +801,8 @@ class MavlinkLink:
             self.global_position = rec
         elif isinstance(rec, CommandAck):
             self.acks[rec.command] = rec
+        elif isinstance(rec, LandedStateTelemetry):
+            self.landed_state = None if rec.landed_state == "undefined" else rec.landed_state
 
     def wait_autopilot(self, timeout_s: float = 10.0, sleep: Callable[[float], None] = time.sleep) -> HeartbeatTelemetry:
         """Heartbeat and poll until the autopilot's first heartbeat pins its ids; raise MavlinkError on timeout."""

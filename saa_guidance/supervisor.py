@@ -24,6 +24,12 @@ and for good: the supervisor never asks for OFFBOARD/GUIDED again by itself (a n
 asks to arm unless ``allow_arm`` is set, and never for OFFBOARD/GUIDED on a disarmed vehicle without it. A vehicle
 that is not armed is only ever sent zero velocity; with ``allow_arm`` the supervisor asks once to arm, holds until
 the heartbeat shows it armed, and stops when it has not within ``arm_timeout_s``; a disarm after that stops it.
+
+Take-off is the pilot's: while the autopilot reports the vehicle on the ground, taking off or landing
+(EXTENDED_SYS_STATE), the supervisor does not ask for OFFBOARD/GUIDED (ArduCopter ignores GUIDED velocity setpoints
+on the ground anyway). The one exception is PX4 with ``allow_arm``, which may fly its mission from the ground in
+OFFBOARD. A vehicle that lands after having been in the air under command stops commanding for good. An autopilot
+that does not report a landed state is engaged as before.
 """
 
 from __future__ import annotations
@@ -110,7 +116,8 @@ class SupervisorInputs:
     """Everything the supervisor looks at, at ``t_ns`` (all times on one monotonic clock, ns; None = never seen).
 
     autopilot_kind: 'px4' or 'ardupilot' (None before the first heartbeat). setpoint_enu_mps / yaw_rate_radps:
-    the guidance output (world ENU), None when guidance has nothing.
+    the guidance output (world ENU), None when guidance has nothing. landed_state: what the autopilot says of the
+    vehicle (None when it has not said, or says "undefined": the engagement then does not wait for it).
     """
 
     t_ns: int
@@ -124,6 +131,7 @@ class SupervisorInputs:
     setpoint_enu_mps: np.ndarray | None = None
     yaw_rate_radps: float = 0.0
     nav_reason: str = ""
+    landed_state: str | None = None  # "on_ground", "in_air", "takeoff", "landing" (EXTENDED_SYS_STATE); None: unknown
 
 
 @dataclass(frozen=True, slots=True)
@@ -140,6 +148,10 @@ class SupervisorDecision:
     state: SupervisorState
     reason: str
     events: tuple[str, ...] = field(default_factory=tuple)
+
+
+# landed states in which the supervisor does not ask for OFFBOARD/GUIDED, and how the reason says them
+_NOT_IN_AIR = {"on_ground": "on the ground", "takeoff": "taking off", "landing": "landing"}
 
 
 class Supervisor:
@@ -160,6 +172,7 @@ class Supervisor:
         self._arm_requested = False
         self._t_arm_req: int | None = None
         self._armed_seen = False  # armed while in OFFBOARD/GUIDED: a disarm after that ends commanding
+        self._in_air_seen = False  # in the air while in OFFBOARD/GUIDED: a landing after that ends commanding
         self.history: list[tuple[int, str, str]] = []  # (t_ns, state, reason)
         self.first_hold_ns: int | None = None
         self.stopped_ns: int | None = None
@@ -217,8 +230,12 @@ class Supervisor:
             elif self._t_arm_req is not None and not self._armed_seen and t - self._t_arm_req > c.arm_timeout_s * 1e9:
                 self._go(t, SupervisorState.STOPPED, f"arming refused: not armed {c.arm_timeout_s:g} s after asking",
                          events)
+            elif self._in_air_seen and x.landed_state == "on_ground":
+                self._go(t, SupervisorState.STOPPED, "vehicle landed: stopped commanding", events)
         if in_command and x.armed is True:
             self._armed_seen = True
+        if in_command and x.landed_state == "in_air":
+            self._in_air_seen = True
 
         fault = self._sensor_fault(x)
         if self.state == SupervisorState.WAITING:
@@ -258,6 +275,13 @@ class Supervisor:
                     # taking a disarmed vehicle into OFFBOARD/GUIDED would only end in "disarmed: stopped"
                     self._go(t, SupervisorState.ENGAGING, f"vehicle disarmed: waiting for the pilot to arm before "
                              f"asking for {ENGAGE_MODE[kind]}", events)
+                elif x.landed_state in _NOT_IN_AIR and not (
+                        c.allow_arm and kind == "px4" and x.landed_state == "on_ground"):
+                    # the companion does not take off: the pilot does (PX4 with allow_arm: OFFBOARD from the ground)
+                    why = ("; ArduCopter does not take off on GUIDED velocity setpoints" if kind == "ardupilot"
+                           and x.landed_state == "on_ground" else "")
+                    self._go(t, SupervisorState.ENGAGING, f"vehicle {_NOT_IN_AIR[x.landed_state]}{why}: waiting for "
+                             f"it to be in the air before asking for {ENGAGE_MODE[kind]}", events)
                 elif not fault and (self._t_mode_req is None or t - self._t_mode_req >= c.engage_retry_s * 1e9):
                     # sensors and navigation are good: ask (and ask again every engage_retry_s)
                     self._go(t, SupervisorState.ENGAGING, f"asking for {ENGAGE_MODE[kind]}", events)

@@ -138,6 +138,7 @@ class AutopilotSim:
             self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=_refuse, link_id=0)
         self.vehicle_type = vehicle_type
         self.max_runtime_s = max_runtime_s
+        self.landed_state = mavlink.MAV_LANDED_STATE_IN_AIR  # what EXTENDED_SYS_STATE reports (set_landed)
         self.intervals_s: dict[int, float] = {}
         if kind == "px4":  # PX4's onboard link streams by default
             for mid, hz in ((mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0), (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0)):
@@ -312,7 +313,7 @@ class AutopilotSim:
         elif mid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
             self.conn.mav.sys_status_send(0, 0, 0, 500, 16000, -1, -1, 0, 0, 0, 0, 0, 0)
         elif mid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            self.conn.mav.extended_sys_state_send(0, mavlink.MAV_LANDED_STATE_IN_AIR)
+            self.conn.mav.extended_sys_state_send(0, self.landed_state)
         elif mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             pass  # the 1 Hz heartbeat runs anyway
 
@@ -330,6 +331,9 @@ def _sim_proc(kind: str, port: int, kwargs: dict, conn) -> None:
                 conn.send(("ok", sim.now() + sim._t0))
             elif cmd == "link":
                 sim.send_enabled = bool(arg)
+                conn.send(("ok", sim.now() + sim._t0))
+            elif cmd == "landed":
+                sim.landed_state = int(arg)
                 conn.send(("ok", sim.now() + sim._t0))
             elif cmd == "query":
                 with sim._lock:
@@ -378,6 +382,10 @@ class SimProcess:
     def set_link(self, enabled: bool) -> float:
         """Stop (False) or resume everything the autopilot sends; returns time.monotonic()."""
         return self._ask("link", enabled)
+
+    def set_landed(self, state: int) -> float:
+        """The MAV_LANDED_STATE EXTENDED_SYS_STATE reports from now on; returns time.monotonic()."""
+        return self._ask("landed", state)
 
     def query(self) -> dict:
         return self._ask("query")

@@ -93,6 +93,7 @@ class Rig:
         for s in ("lidar", "imu", "lidar_returns"):
             self.stream.resume(s)
         self.sim.set_link(True)
+        self.sim.set_landed(2)  # MAV_LANDED_STATE_IN_AIR
         self.sim.pilot_set_mode("LOITER")
         t_end = time.monotonic() + 10.0
         while time.monotonic() < t_end:
@@ -166,6 +167,39 @@ def test_engages_guided_and_streams_setpoints(rig):
     assert len(arrived) >= 20
     assert rep.n_nav_states > 0 and rep.n_tracks_updates > 0
     assert any("autopilot ardupilot system 1 component 1" in e for _, e in rep.events)
+    rig.restore()
+
+
+def test_guided_waits_for_the_vehicle_in_the_air_and_the_mission_starts_there(rig):
+    """Before: GUIDED was asked for with the vehicle on the ground (ArduCopter ignores velocity setpoints there), and
+    the mission was anchored at the session's first navigation state and its clock ran from then on."""
+    rig.sim.set_landed(1)  # MAV_LANDED_STATE_ON_GROUND
+    t_end = time.monotonic() + 5.0
+    while rig.app.link.landed_state != "on_ground" and time.monotonic() < t_end:  # it reports at 1 Hz
+        rig.app.pump(0.1)
+    assert rig.app.link.landed_state == "on_ground"
+    marks: dict = {}
+
+    def tick(app, now):
+        marks.setdefault("t0", now)
+        if "air" not in marks and now - marks["t0"] > 4e9:
+            marks["air"] = int(rig.sim.set_landed(2) * 1e9)  # the pilot has taken off
+        d = app.last_decision
+        if "active" not in marks and d is not None and str(d.state) == "active":
+            marks["active"] = now
+        if ("active" in marks and now - marks["active"] > 1.5e9) or now - marks["t0"] > 40e9:
+            app.stop()
+
+    rig.app.on_tick = tick
+    rig.app._stop = False
+    rep = rig.app.run(duration_s=40.0)
+    assert "active" in marks, rep.events
+    guided = [t for t, m in rep.mode_requests if m == "GUIDED"]
+    assert guided and guided[0] > marks["air"], (guided, marks)
+    assert any(r == "vehicle on the ground; ArduCopter does not take off on GUIDED velocity setpoints: waiting for "
+               "it to be in the air before asking for GUIDED" for _, _, r in rep.supervisor_history)
+    starts = [t for t, e in rep.events if e.startswith("mission started at the position where the companion took")]
+    assert len(starts) == 1 and starts[0] >= marks["active"]
     rig.restore()
 
 

@@ -28,12 +28,14 @@ class World:
         self.nav_ok = True
         self.sensors_on = {"lidar": True, "imu": True, "hb": True}
         self.grant_modes = True
+        self.landed: str | None = None  # EXTENDED_SYS_STATE's landed state (None: never reported)
         self.requests: list[tuple[int, str]] = []
         self._pending_mode: str | None = None
 
     def inputs(self, setpoint=V) -> SupervisorInputs:
         return SupervisorInputs(self.t, self.lidar, self.imu, self.nav_ok, self.kind, self.mode, self.armed, self.hb,
-                                setpoint, 0.1 if setpoint is not None else 0.0, "" if self.nav_ok else "stale")
+                                setpoint, 0.1 if setpoint is not None else 0.0, "" if self.nav_ok else "stale",
+                                self.landed)
 
     def run(self, sup: Supervisor, seconds: float, dt_ms: int = 50) -> list:
         out = []
@@ -268,3 +270,59 @@ def test_engaging_says_what_it_waits_for():
     w.sensors_on["lidar"] = True
     w.run(sup, 0.1)
     assert [m for _, m in w.requests] == ["GUIDED"]
+
+
+@pytest.mark.parametrize("kind", ["ardupilot", "px4"])
+def test_take_off_is_the_pilots_guided_is_asked_for_once_in_the_air(kind):
+    # before: GUIDED was asked for as soon as the pilot armed on the ground, where ArduCopter ignores velocity
+    # setpoints; the pilot then had to switch away to take off, which ends the session for good
+    w = World(kind, "LOITER" if kind == "ardupilot" else "POSCTL")
+    w.landed = "on_ground"
+    sup = Supervisor()
+    ds = w.run(sup, 4.0)
+    assert w.requests == [] and sup.state == SupervisorState.ENGAGING
+    mode = "GUIDED" if kind == "ardupilot" else "OFFBOARD"
+    assert sup.reason == ("vehicle on the ground; ArduCopter does not take off on GUIDED velocity setpoints: waiting "
+                          "for it to be in the air before asking for GUIDED" if kind == "ardupilot" else
+                          "vehicle on the ground: waiting for it to be in the air before asking for OFFBOARD")
+    assert all(d.action != Action.COMMAND and not d.velocity_enu_mps.any() for d in ds)
+    w.landed = "takeoff"
+    w.run(sup, 0.5)
+    assert w.requests == [] and sup.reason.startswith("vehicle taking off: waiting")
+    w.landed = "in_air"
+    w.run(sup, 1.0)
+    assert [m for _, m in w.requests] == [mode] and sup.state == SupervisorState.ACTIVE
+    assert w.run(sup, 0.2)[-1].action == Action.COMMAND
+
+
+def test_a_landing_under_command_stops_for_good():
+    w = World()
+    w.landed = "in_air"
+    sup = Supervisor()
+    w.run(sup, 2.0)
+    assert sup.state == SupervisorState.ACTIVE
+    w.landed = "landing"  # the mission descends: still commanding
+    assert w.run(sup, 0.5)[-1].action == Action.COMMAND
+    w.landed = "on_ground"
+    d = w.run(sup, 0.1)[-1]
+    assert sup.state == SupervisorState.STOPPED and sup.reason == "vehicle landed: stopped commanding"
+    assert d.action == Action.NONE
+    w.landed = "in_air"  # taking off again does not give control back
+    w.run(sup, 2.0)
+    assert sup.state == SupervisorState.STOPPED and [m for _, m in w.requests] == ["GUIDED"]
+
+
+def test_px4_with_allow_arm_may_fly_from_the_ground_and_an_unknown_landed_state_does_not_wait():
+    w = World("px4", "POSCTL", armed=False)
+    w.landed = "on_ground"
+    sup = Supervisor(SupervisorConfig(allow_arm=True))
+    w.run(sup, 3.0)
+    assert [m for _, m in w.requests] == ["OFFBOARD"] and sup.state == SupervisorState.ACTIVE
+    w.armed = True
+    assert w.run(sup, 0.2)[-1].action == Action.COMMAND  # on the ground, never in the air yet: not "landed"
+    for landed in (None, "undefined"):  # an autopilot that does not say: engaged as before
+        w = World()
+        w.landed = landed
+        sup = Supervisor()
+        w.run(sup, 2.0)
+        assert sup.state == SupervisorState.ACTIVE, landed
