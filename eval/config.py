@@ -25,6 +25,7 @@ from hw.mavlink import MavlinkConfig
 from hw.rig import RigConfig
 from hw.vn_serial import VnSerialConfig
 from saa_guidance.config import GuidanceConfig
+from saa_guidance.frames import HeadingAlignmentConfig
 from saa_guidance.supervisor import SupervisorConfig
 from saa_nav.config import NavConfig
 from saa_perception.config import PerceptionConfig
@@ -56,8 +57,8 @@ class PipelineConfig(_Strict):
     nav_mode: Literal["fused", "lidar_only"] = "fused"
     perception: bool = True
     mission_waypoints_m: list[tuple[float, float, float]] | None = Field(
-        None, description="world-ENU waypoints relative to where the companion takes control (m), flown from then; "
-        "None: hold station there"
+        None, description="waypoints as offsets east, north, up (the autopilot's local ENU, m) from where the "
+        "companion takes control, flown from then; None: hold station there"
     )
     nav_max_age_s: float = Field(0.5, gt=0.0, description="an older navigation estimate is unhealthy")
     imu_output_hz: float = Field(50.0, gt=0.0, description="IMU-rate states sent back by the localizer")
@@ -92,6 +93,7 @@ class LiveConfig(_Strict):
     camera: CameraLiveConfig | None = None
     record: RecordConfig = RecordConfig()
     pipeline: PipelineConfig = PipelineConfig()
+    alignment: HeadingAlignmentConfig = HeadingAlignmentConfig()
     setpoint_rate_hz: float = Field(20.0, ge=10.0, le=50.0, description="PX4/ArduPilot want >= 10 Hz")
     connect_timeout_s: float = Field(10.0, gt=0.0)
     imu_hold_max_s: float = Field(0.03, ge=0.0, description="longest an IMU sample waits for the LIDAR watermark")

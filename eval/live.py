@@ -61,7 +61,8 @@ import numpy as np
 
 from eval.config import LiveConfig, SaaConfig
 from hw.errors import ConfigError, SaaError
-from hw.mavlink import MavlinkConfig
+from hw.mavlink import AttitudeTelemetry, MavlinkConfig
+from saa_guidance.frames import HeadingAlignment
 
 __all__ = ["LiveApp", "LiveConfig", "LiveError", "LiveReport", "SaaConfig", "TOPICS", "live_nav_inputs"]
 
@@ -478,6 +479,7 @@ class LiveApp:
         self.supervisor = None
         self.nav_latest = None  # NavStateEstimate
         self.nav_origin = None  # position where the companion took control (the mission is relative to it)
+        self.alignment = HeadingAlignment(cfg.live.alignment)  # world frame -> the autopilot's local frame
         self.tracks = None
         self.tracks_t_ns: int | None = None
         self.lidar_last_ns: int | None = None
@@ -747,7 +749,9 @@ class LiveApp:
         wps = self.cfg.live.pipeline.mission_waypoints_m
         t0 = 0.0
         if wps:
-            W = np.vstack([origin, origin + np.asarray(wps, dtype=float)])
+            # the offsets are in the autopilot's ENU (east, north, up): into the world frame
+            back = -self.alignment.offset(self.clock_ns())[0]
+            W = np.vstack([origin, origin + np.array([HeadingAlignment.rotate(w, back) for w in wps])])
             mission = CubicSplineTrajectory.from_waypoints(W, g.cruise_speed_mps, t0_s=t0,
                                                            max_accel_mps2=g.limits.max_accel_mps2)
         else:
@@ -823,7 +827,9 @@ class LiveApp:
                     self._frame_to_perception(frame)
         # autopilot
         self.link.tick()
-        self.link.poll()
+        for rec in self.link.poll():
+            if isinstance(rec, AttitudeTelemetry):
+                self.alignment.add_autopilot(rec.t_ns, rec.yaw_enu_rad)
         # workers
         self._drain_workers()
 
@@ -895,6 +901,7 @@ class LiveApp:
                     for s in states:
                         if self.nav_latest is None or s.t_ns >= self.nav_latest.t_ns:
                             self.nav_latest = s
+                        self.alignment.add_nav(s.t_ns, _yaw_of(np.asarray(s.T_world_body)))
                         if s.kind == "scan":
                             self.report.n_nav_states += 1
                             self._rec_json("nav", s.t_ns, {
@@ -937,13 +944,16 @@ class LiveApp:
             return False, f"navigation estimate {age:.2f} s old"
         if s.health not in (Health.OK, Health.DEGRADED):
             return False, f"navigation {s.health.value}"
+        if self.alignment.offset(now)[0] is None:  # the direction of a setpoint is not known
+            return False, f"heading to the autopilot's frame: {self.alignment.offset(now)[1]}"
         return True, ""
 
     def _control(self, now: int) -> None:
         from saa_guidance.guidance import GuidanceError, NavState
         from saa_guidance.supervisor import Action, SupervisorInputs, SupervisorState
 
-        if self.guidance is None and self.supervisor.state == SupervisorState.ACTIVE and self.nav_latest is not None:
+        if (self.guidance is None and self.supervisor.state == SupervisorState.ACTIVE and self.nav_latest is not None
+                and self.alignment.offset(now)[0] is not None):
             # The mission starts where and when the companion has control: anchored at the first navigation state
             # it was made from a session started on the ground (before take-off), and its clock ran while engaging.
             self.nav_origin = np.array(self.nav_latest.position_m, dtype=float)
@@ -985,13 +995,19 @@ class LiveApp:
             link.arm()
         arrivals, self._fresh_arrivals = self._fresh_arrivals, []
         if d.action in (Action.COMMAND, Action.HOLD):
-            sp = link.send_velocity(d.velocity_enu_mps, d.yaw_rate_radps)
+            # world -> the autopilot's local ENU (its heading: saa_guidance.frames); a hold's zero stays zero
+            offset = self.alignment.offset(now)[0]
+            v_send = (HeadingAlignment.rotate(d.velocity_enu_mps, offset) if offset is not None
+                      else np.zeros(3))
+            sp = link.send_velocity(v_send, d.yaw_rate_radps if offset is not None else 0.0)
             self.report.setpoint_t_ns.append(sp.t_ns)
             for a, t_done in arrivals:
                 self.report.scan_to_setpoint_ns.append(sp.t_ns - a)
                 self.report.result_to_setpoint_ns.append(sp.t_ns - t_done)
             j = sp.to_json()
             j.update(action=str(d.action), state=str(d.state), reason=d.reason,
-                     guidance_reason=None if g_out is None else str(g_out.reason))
+                     guidance_reason=None if g_out is None else str(g_out.reason),
+                     velocity_world_mps=np.asarray(d.velocity_enu_mps, dtype=float).round(6).tolist(),
+                     heading_offset_rad=None if offset is None else round(offset, 6))
             self._rec_json("setpoint", sp.t_ns, j)
         self.report.latency_source = "perception result" if self.cfg.live.pipeline.perception else "localizer scan state"

@@ -96,7 +96,8 @@ class ReceivedSetpoint:
 class AutopilotSim:
     """A simulated autopilot sending to ``127.0.0.1:companion_port`` (the companion listens with udpin).
 
-    kind: "arducopter" or "px4". start_mode: the mode at start (ArduCopter default LOITER, PX4 POSCTL).
+    kind: "arducopter" or "px4". start_mode: the mode at start (ArduCopter default LOITER, PX4 POSCTL). yaw_rad:
+    the vehicle's heading in the autopilot's local ENU frame at start (its ATTITUDE yaw).
     url: another pymavlink connection for the autopilot's side (e.g. ``tcpin:127.0.0.1:PORT``, a TCP server the
     companion connects to with ``tcp:``); pty_fd: the master descriptor of a pty whose slave the companion opens
     as a serial line. By default it sends UDP to ``companion_port``.
@@ -116,11 +117,12 @@ class AutopilotSim:
         vehicle_type: int = mavlink.MAV_TYPE_HEXAROTOR,
         url: str | None = None,
         pty_fd: int | None = None,
+        yaw_rad: float = 0.0,
     ) -> None:
         self.kind = kind
         self.sysid, self.compid = sysid, compid
         self.model = AutopilotModel(kind, mode=start_mode or ("LOITER" if kind == "arducopter" else "POSCTL"),
-                                    armed=armed)
+                                    armed=armed, yaw_rad=yaw_rad)
         if pty_fd is not None:
             self.conn = _PtyMaster(pty_fd, source_system=sysid, source_component=compid)
         else:

@@ -11,6 +11,7 @@ failsafe fires for the right cause; the exact limits are tested on the pure stat
 
 from __future__ import annotations
 
+import math
 import os
 import time
 
@@ -24,6 +25,7 @@ from eval.replay import StreamerProcess
 from hw.lidar_udp import LidarUdpConfig
 from hw.mavlink import MavlinkConfig
 from hw.vn_serial import VnSerialConfig
+from saa_guidance.frames import HeadingAlignment
 from saa_guidance.supervisor import SupervisorConfig
 
 pytestmark = pytest.mark.slow
@@ -32,28 +34,30 @@ pytestmark = pytest.mark.slow
 LOADED_MACHINE = dict(imu_timeout_s=0.6, lidar_timeout_s=0.75, startup_grace_s=60.0)
 
 
-def _config(mport: int, lport: int, pport: int, vn_device: str, camera=None, **sup) -> SaaConfig:
+def _config(mport: int, lport: int, pport: int, vn_device: str, camera=None, pipeline=None, guidance=None,
+            **sup) -> SaaConfig:
     return SaaConfig(
         live=LiveConfig(
             mavlink=MavlinkConfig(url=f"udpin:127.0.0.1:{mport}"),
             lidar=LidarUdpConfig(bind_address="127.0.0.1", data_port=lport, position_port=pport),
             vn200=VnSerialConfig(port=vn_device, baud=921600, ack_timeout_s=0.05),
             supervisor=SupervisorConfig(**{**LOADED_MACHINE, **sup}),
-            pipeline={"nav_max_age_s": 2.0},
+            pipeline={"nav_max_age_s": 2.0, **(pipeline or {})},
             camera=camera,
         ),
-        guidance={"nav_timeout_s": 2.0},
+        guidance={"nav_timeout_s": 2.0, **(guidance or {})},
     )
 
 
 class Rig:
     """Streamer + app + simulator, and one session at a time."""
 
-    def __init__(self, kind: str, camera=None, **sup) -> None:
+    def __init__(self, kind: str, camera=None, pipeline=None, sim_yaw_rad: float = 0.0, guidance=None, **sup) -> None:
         self.mport, lport, pport = free_udp_port(), free_udp_port(), free_udp_port()
         self.stream = StreamerProcess({"static_hover_s": 300.0}, lidar_port=lport, position_port=pport).start()
-        self.app = LiveApp(_config(self.mport, lport, pport, self.stream.vn_device, camera, **sup)).open()
-        self.sim = SimProcess(kind, self.mport).start()
+        self.app = LiveApp(_config(self.mport, lport, pport, self.stream.vn_device, camera, pipeline, guidance,
+                                   **sup)).open()
+        self.sim = SimProcess(kind, self.mport, yaw_rad=sim_yaw_rad).start()
 
     def close(self) -> None:
         for f in (self.app.close, self.sim.stop, self.stream.finish):
@@ -293,6 +297,31 @@ def test_px4_offboard_after_a_setpoint_stream(rig):
     stops = [r_ for _, s, r_ in rep.supervisor_history if s == "stopped"]
     assert stops and "mode changed to POSCTL" in stops[0]
     assert px4.query()["mode"] == "POSCTL"
+
+
+def test_setpoints_and_the_mission_are_turned_into_the_autopilots_frame():
+    """The localizer's world x axis is the body's heading at its start; the autopilot's local frame is north-aligned
+    (here the vehicle heads 60 deg from east in it). Before: world-frame setpoints were sent as if their x axis were
+    east, so every manoeuvre flew turned by that difference; now the offset is measured from ATTITUDE, setpoints
+    are turned by it, and mission offsets (east, north, up) are turned into the world frame."""
+    # no yaw-rate commands: the replayed hover cannot turn with the simulated vehicle (open loop), so the two
+    # headings would drift apart and the offset rightly be refused
+    r = Rig("arducopter", pipeline={"mission_waypoints_m": [[10.0, 0.0, 0.0]]}, sim_yaw_rad=math.radians(60.0),
+            guidance={"follower": {"min_speed_for_heading_mps": 100.0}})
+    try:
+        rep, m = r.session(active_s=2.5, after_s=0.0)
+        off, why = r.app.alignment.offset(r.app.clock_ns())
+        assert why == "" and math.degrees(off) == pytest.approx(60.0, abs=2.0)  # the replayed hover keeps yaw 0
+        mission_end = r.app.guidance.mission.sample(1e6)[0] - r.app.nav_origin
+        # (the offset as measured at the hand-over; it has moved by a few hundredths of a degree since)
+        np.testing.assert_allclose(mission_end, HeadingAlignment.rotate([10.0, 0.0, 0.0], -off), atol=0.02)
+        v_world = r.app.last_guidance.velocity_enu_mps  # towards the waypoint: -60 deg in the world frame
+        assert math.degrees(math.atan2(v_world[1], v_world[0])) == pytest.approx(-60.0, abs=5.0)
+        v_ap = r.sim.query()["velocity_enu_mps"]  # what the autopilot flies: east
+        assert np.hypot(v_ap[0], v_ap[1]) > 0.5 and math.degrees(math.atan2(v_ap[1], v_ap[0])) == pytest.approx(
+            0.0, abs=5.0)
+    finally:
+        r.close()
 
 
 def test_camera_frames_reach_the_perception_worker_with_their_poses(tmp_path):
