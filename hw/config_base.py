@@ -9,15 +9,44 @@ silently: two ``rig:`` blocks would fly the second rig without a word).
 from __future__ import annotations
 
 import yaml
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, model_validator
 
 __all__ = ["StrictConfig", "load_yaml"]
 
 
 class StrictConfig(BaseModel):
-    """Base of the configuration models: extra keys forbidden, frozen, floats finite."""
+    """Base of the configuration models: extra keys forbidden, frozen, floats finite.
+
+    A section given as a mapping fills in over its field's default, not over its class's: where the two differ
+    (``RigConfig.body_from_cam``, a rotated mounting; the live supervisor's ``startup_grace_s``) a partial section
+    keeps the rest of the documented default instead of silently falling back to the class's."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _partial_sections_over_field_defaults(cls, data):
+        if not isinstance(data, dict):
+            return data
+        out = None
+        for name, field in cls.model_fields.items():
+            value = data.get(name)
+            if not isinstance(value, dict):
+                continue
+            default = field.get_default(call_default_factory=True)
+            if isinstance(default, BaseModel) and default.model_fields_set:
+                out = dict(data) if out is None else out
+                out[name] = _over(default, value)
+        return data if out is None else out
+
+
+def _over(default: BaseModel, value: dict) -> dict:
+    """``value`` (a partial mapping) over the fields ``default`` sets explicitly, recursively into sub-sections."""
+    out = {k: getattr(default, k) for k in default.model_fields_set}
+    for k, v in value.items():
+        d = out.get(k)
+        out[k] = _over(d, v) if isinstance(d, BaseModel) and isinstance(v, dict) else v
+    return out
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):

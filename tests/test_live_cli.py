@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 import yaml
 from conftest import data_file
+from pydantic import BaseModel
 from typer.testing import CliRunner
 
 from eval.cli import app
-from eval.config import LiveConfig, SaaConfig, load_config
+from eval.config import LiveConfig, SaaConfig, config_from_mapping, load_config
 from hw.errors import ConfigError
 from hw.lidar_udp import LidarUdpConfig, VelodyneUdpDriver
 from hw.pcap import iter_udp
@@ -70,6 +71,39 @@ def test_live_config_is_a_section_of_the_root_config(tmp_path):
 
     with pytest.raises(LiveError, match="LiveApp takes the root configuration .*got a LiveConfig"):
         LiveApp(LiveConfig())  # the section alone does not say which rig and pipeline to fly
+
+
+def test_a_partial_section_fills_in_over_the_documented_defaults(tmp_path):
+    # README: --config loads a partial YAML over the defaults. Before, a section given as a mapping fell back to its
+    # class's defaults where its field's differ: README's own live example (supervisor: lidar_timeout_s and
+    # imu_timeout_s) cut live.supervisor.startup_grace_s from 20 s to 2 s, body_from_cam: {xyz_m: ...} turned the
+    # camera's rotation into the identity, body_from_lidar: {rpy_rad: ...} moved the VLP-16 down to the IMU.
+    (tmp_path / "c.yaml").write_text(
+        "rig:\n  body_from_cam: {xyz_m: [0.12, 0.0, 0.05]}\n  body_from_lidar: {rpy_rad: [0.0, 0.0, 0.01]}\n"
+        "live:\n  supervisor: {lidar_timeout_s: 0.5, imu_timeout_s: 0.1}\n")
+    c, d = load_config(tmp_path / "c.yaml"), SaaConfig()
+    assert c.live.supervisor == d.live.supervisor and c.live.supervisor.startup_grace_s == 20.0
+    assert c.rig.body_from_cam.xyz_m == (0.12, 0.0, 0.05) and c.rig.body_from_cam.rpy_rad == d.rig.body_from_cam.rpy_rad
+    assert np.allclose(c.rig.T_body_cam[:3, 2], [1.0, 0.0, 0.0])  # cam z (forward) is still body x
+    assert c.rig.body_from_lidar.rpy_rad == (0.0, 0.0, 0.01) and c.nav.body_from_lidar()[2, 3] == 0.15
+
+    def sections(model, path=()):
+        for name in type(model).model_fields:
+            value = getattr(model, name)
+            if isinstance(value, BaseModel):
+                yield (*path, name)
+                yield from sections(value, (*path, name))
+
+    for path in sections(d):  # every section, given empty, is its default
+        data: dict = {}
+        node = data
+        for key in path:
+            node = node.setdefault(key, {})
+        assert config_from_mapping(data, "x") == d, ".".join(path)
+    from eval.sim.config import FlightConfig
+
+    # the simulator's rig renders its camera at 640x360, 5 Hz: a rig section that does not touch it keeps that
+    assert FlightConfig.model_validate({"rig": {"lidar": {"rpm": 600.0}}}).rig == FlightConfig().rig
 
 
 def test_old_live_only_files_are_refused_with_how_to_convert(tmp_path):
