@@ -429,9 +429,11 @@ def _read_estimate_tum(path, read_tum) -> Trajectory:
 def evaluate_estimate(
     path: str | Path, out_dir: str | Path, estimate: str, opts: EvalOptions = EvalOptions(), config=None
 ) -> dict:
-    """Judge an external estimate (a TUM file, or a pose/odometry topic of the recording) against its GNSS.
+    """Judge an external estimate (a TUM file, or a pose/odometry topic of the recording) against the recording's
+    truth, chosen by ``opts.truth`` as for the localizers (truth poses when present, else GNSS; never the estimate's
+    own topic).
 
-    This is the path for recordings without LIDAR (e.g. a wheel-odometry bag): the localizers do not run.
+    This is also the path for recordings without LIDAR (e.g. a wheel-odometry bag): the localizers do not run.
     """
     from eval.config import SaaConfig
     from eval.outputs import check_output_dir
@@ -443,9 +445,11 @@ def evaluate_estimate(
     run = RunResult(recording=str(path))
     if Path(estimate).is_dir():
         raise EvalError(f"estimate {estimate}: is a directory; expected a TUM file or a pose/odometry topic of {path}")
+    topic = None
     if Path(estimate).suffix == ".tum" or Path(estimate).is_file():
         run.estimates["estimate"] = _read_estimate_tum(estimate, read_tum)
     else:
+        topic = estimate
         from hw.recording import StreamSelectionError
 
         try:
@@ -472,6 +476,15 @@ def evaluate_estimate(
         skipped = rec.skipped.summary()
     run.skipped = skipped
     run.counts = {"gnss": len(run.gnss), "estimate": len(run.estimates["estimate"])}
-    metrics, arrays = evaluate_run(run, EvalOptions(**{**opts.__dict__, "truth": "gps"}))
+    # The truth as for the localizers (--truth; before, always GNSS, even with truth poses or --truth TOPIC given).
+    with open_recording(path) as rec:
+        run.streams = [s for s in rec.streams() if s.name != topic]
+    if topic is not None and opts.truth == topic:
+        raise EvalError(f"{path}: --truth {topic} is the estimate itself; choose another truth")
+    stream = choose_truth_stream(run.streams, opts.truth, str(path))
+    if stream is not None:
+        run.truth_poses = load_truth_poses(path, stream)
+        run.truth_note = stream
+    metrics, arrays = evaluate_run(run, opts)
     write_outputs(Path(out_dir), metrics, arrays, run, cfg.to_yaml())
     return metrics

@@ -16,7 +16,7 @@ from conftest import data_file
 from eval.trajectory import Trajectory
 from eval.tum import read_tum, write_tum
 from hw.bag_writer import BagWriter
-from hw.records import GnssFix, ImuSample, LidarScan
+from hw.records import GnssFix, ImuSample, LidarScan, PoseStamped
 
 SAA = [sys.executable, "-m", "eval"]
 
@@ -105,6 +105,33 @@ def test_husky_wheel_odometry_against_its_gnss(tmp_path, shared_data):
     assert 0.3 < m["estimate"]["ate_rmse_m"] < 100.0
     assert m["estimate"]["matched_poses"] > 1000
     assert (out / "truth.tum").exists() and (out / "estimate.tum").exists()
+
+
+def test_an_external_estimate_is_judged_against_the_truth_that_truth_names(tmp_path, sim_bag, sim_records):
+    # --truth auto means truth poses when present, else GNSS (eval-traj --help), for --estimate as for the
+    # localizers. Before, --estimate was always judged against GNSS: --truth was ignored, and the bag's own truth
+    # given back as the estimate scored the GNSS noise instead of zero.
+    truth = [r for r in sim_records if isinstance(r, PoseStamped) and r.child_frame == "body"]
+    tum = tmp_path / "truth_as_estimate.tum"
+    write_tum(tum, Trajectory.from_poses(np.array([p.t_ns for p in truth]), np.stack([p.T_world_body for p in truth])))
+
+    def judged(*options: str) -> dict:
+        out = tmp_path / f"ev{len(list(tmp_path.iterdir()))}"
+        r = saa("eval-traj", sim_bag, "--out", out, *options)
+        assert r.returncode == 0, r.stderr
+        return json.loads((out / "metrics.json").read_text())
+
+    for options in ((), ("--truth", "/truth/body")):
+        m = judged("--estimate", tum, *options)
+        assert m["truth"]["source"] == "poses" and m["truth"]["stream"] == "/truth/body"
+        assert m["estimate"]["ate_rmse_m"] < 1e-3
+    m = judged("--estimate", tum, "--truth", "gps")
+    assert m["truth"]["source"] == "gps" and m["estimate"]["ate_rmse_m"] > 0.1
+    # a pose topic as the estimate is never its own truth: auto falls back to GNSS, naming it is refused
+    assert judged("--estimate", "/truth/body")["truth"]["source"] == "gps"
+    r = saa("eval-traj", sim_bag, "--out", tmp_path / "self", "--estimate", "/truth/body", "--truth", "/truth/body")
+    assert r.returncode == 1 and r.stderr.strip() == (
+        f"saa: error: {sim_bag}: --truth /truth/body is the estimate itself; choose another truth")
 
 
 def test_recording_without_imu(tmp_path, sim_records):
