@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import typer
@@ -163,7 +164,8 @@ def track_eval(
 
 def bench_track(
     track: Path = typer.Option(
-        None, help="A motion-capture CSV; default: a holybro track in ../shared/data, else a synthetic figure-eight."
+        None, help="A motion-capture CSV; default: a holybro track of the shared data ($SAA_SHARED_DATA, else "
+        "../shared/data), else a synthetic figure-eight."
     ),
     scans: int = typer.Option(600, help="Scans to time (10 Hz)."),
 ) -> None:
@@ -178,7 +180,8 @@ def bench_track(
     from eval import track_eval as te
 
     cfg = te.EvalConfig()
-    default = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "uav_tracks" / "holybro_track_1.csv"
+    shared = Path(os.environ.get("SAA_SHARED_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
+    default = shared / "uav_tracks" / "holybro_track_1.csv"
     path = track or (default if default.is_file() else None)
     if path is not None:
         tr = te.load_track(path, cfg)

@@ -340,3 +340,26 @@ def test_cli_caps_the_clutter_rate_at_what_the_scoring_can_tell_from_the_target(
         "average within the 2 m association radius of any point of the 8 m clutter disc)"
     )
     assert not (tmp_path / "o").exists()
+
+
+def test_bench_track_takes_its_default_track_from_saa_shared_data(tmp_path, monkeypatch, capsys):
+    # README: SAA_SHARED_DATA points every command at another data folder. Before, bench track looked only in
+    # ../shared/data: the real track there (or, in a plain clone, the synthetic figure-eight) was timed instead.
+    import sys
+
+    from eval.cli import main
+
+    t = np.arange(0, 4, 0.01)
+    (tmp_path / "uav_tracks").mkdir()
+    _write_track(tmp_path / "uav_tracks" / "holybro_track_1.csv", t + 100.0, _figure_eight(t))
+    monkeypatch.setenv("SAA_SHARED_DATA", str(tmp_path))
+    monkeypatch.setattr(sys, "argv", ["saa", "bench", "track", "--scans", "600"])
+    with pytest.raises(SystemExit) as exc:
+        main()
+    assert exc.value.code in (0, None)
+    assert "tracker update time, 40 scans of holybro_track_1.csv" in " ".join(capsys.readouterr().out.split())
+    monkeypatch.setenv("SAA_SHARED_DATA", str(tmp_path / "empty"))  # no track there: the synthetic one
+    monkeypatch.setattr(sys, "argv", ["saa", "bench", "track", "--scans", "30"])
+    with pytest.raises(SystemExit):
+        main()
+    assert "30 scans of synthetic figure-eight" in " ".join(capsys.readouterr().out.split())
