@@ -20,8 +20,14 @@ def saa_eval(
     out: Path = typer.Option(..., "--out", help="Output folder (created)."),
     workers: int = typer.Option(0, "--workers", min=0, help="Processes (0 = all CPUs)."),
     ray: str = typer.Option(None, "--ray", help="Run on Ray: cluster address, or 'local' for a local Ray."),
-    config: Path = typer.Option(None, "--config", help="YAML with optional 'guidance:' and 'encounters:' sections."),
-    tracks: Path = typer.Option(None, "--tracks", help="Folder of real drone tracks (default: shared/data/uav_tracks)."),
+    config: Path = typer.Option(
+        None, "--config", help="Root config YAML (saa config show): its guidance section is flown, the other "
+        "sections are checked; it may also hold an 'encounters:' section.",
+    ),
+    tracks: Path = typer.Option(
+        None, "--tracks", help="Folder of real drone tracks (default: uav_tracks in $SAA_SHARED_DATA, else in "
+        "../shared/data).",
+    ),
     tracker: str = typer.Option(None, "--tracker", help="factor_graph (default), cv_kf, thesis_kf or simple_cv."),
     sensing: str = typer.Option(
         None, "--sensing", help="detection_model (default: the VLP-16 detection model) or lidar (every sweep "
