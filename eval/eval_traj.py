@@ -450,6 +450,8 @@ def evaluate_estimate(
         run.estimates["estimate"] = _read_estimate_tum(estimate, read_tum)
     else:
         topic = estimate
+        if opts.truth == topic:
+            raise EvalError(f"{path}: --truth {topic} is the estimate itself; choose another truth")
         from hw.recording import StreamSelectionError
 
         try:
@@ -479,8 +481,6 @@ def evaluate_estimate(
     # The truth as for the localizers (--truth; before, always GNSS, even with truth poses or --truth TOPIC given).
     with open_recording(path) as rec:
         run.streams = [s for s in rec.streams() if s.name != topic]
-    if topic is not None and opts.truth == topic:
-        raise EvalError(f"{path}: --truth {topic} is the estimate itself; choose another truth")
     stream = choose_truth_stream(run.streams, opts.truth, str(path))
     if stream is not None:
         run.truth_poses = load_truth_poses(path, stream)
