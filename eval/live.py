@@ -480,6 +480,8 @@ class LiveApp:
         self.nav_latest = None  # NavStateEstimate
         self.nav_origin = None  # position where the companion took control (the mission is relative to it)
         self.alignment = HeadingAlignment(cfg.live.alignment)  # world frame -> the autopilot's local frame
+        self._recording_dir: Path | None = None  # the run folder opened by _open_recording
+        self._made_run_dir = False
         self.tracks = None
         self.tracks_t_ns: int | None = None
         self.lidar_last_ns: int | None = None
@@ -533,6 +535,7 @@ class LiveApp:
             self.vn = VnSerialDriver(lc.vn200, self.clock_ns).open()
         except BaseException:
             self.close()
+            self._discard_recording()
             raise
         self.report.parts = parts
         return self
@@ -541,15 +544,34 @@ class LiveApp:
         from hw.bag_writer import BagWriter
 
         run_dir = Path(run_dir)
+        bag_dir = run_dir / "bag"
+        if bag_dir.exists():  # before anything is written: its config.yaml is that recording's
+            raise LiveError(f"{bag_dir}: a recording already exists there; choose a new run folder")
+        self._made_run_dir = not run_dir.exists()
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.yaml").write_text(self.cfg.to_yaml())
-        bag_dir = run_dir / "bag"
-        if bag_dir.exists():
-            raise LiveError(f"{bag_dir}: a recording already exists there; choose a new run folder")
+        self._recording_dir = run_dir
         r = self.cfg.live.record
         self.bag = _Recorder(BagWriter(bag_dir, storage=r.storage, durable_every_s=r.durable_every_s,
                                        image_format="jpeg" if r.camera_jpeg else "raw").open())
         self.report.run_dir = run_dir
+
+    def _discard_recording(self) -> None:
+        """A start that failed recorded nothing: remove what :meth:`_open_recording` made (the empty bag, its
+        config.yaml, the run folder when it made it), so that no folder looks like a flight that never was."""
+        import shutil
+
+        run_dir, self._recording_dir = self._recording_dir, None
+        if run_dir is None:
+            return
+        shutil.rmtree(run_dir / "bag", ignore_errors=True)
+        (run_dir / "config.yaml").unlink(missing_ok=True)
+        if self._made_run_dir:
+            try:
+                run_dir.rmdir()  # only when empty
+            except OSError:
+                pass
+        self.report.run_dir = None
 
     def _wait_ready(self, timeout_s: float = 60.0) -> None:
         want = {w.kind: w for w in (self.nav_worker, self.perc_worker) if w is not None}

@@ -276,3 +276,31 @@ def test_a_tcp_autopilot_link_closed_and_back_is_an_event_each_way():
     app.link.lost = None
     app._watch_link(4)
     assert seen == [(2, "autopilot link closed by the other end: reconnecting"), (4, "autopilot link reconnected")]
+
+
+def test_a_start_that_fails_leaves_no_run_folder_and_never_touches_an_old_one(tmp_path):
+    # before: a failed start (here the autopilot's host does not resolve) left run/ with an empty bag and a
+    # config.yaml, like a flight that never was; and a run folder already holding a bag had its config.yaml
+    # overwritten before the refusal
+    from autopilot_sim import free_udp_port
+
+    from eval.live import LiveApp, LiveError
+    from hw.mavlink import MavlinkError
+
+    def app(run: Path) -> LiveApp:
+        return LiveApp(SaaConfig(live=LiveConfig(
+            mavlink={"url": "udpout:host-that-does-not-exist.invalid:14550"},
+            lidar=LidarUdpConfig(bind_address="127.0.0.1", data_port=free_udp_port(), position_port=free_udp_port()),
+            vn200=VnSerialConfig(port="/dev/null-vn200"), record={"dir": str(run)},
+            pipeline={"perception": False}), guidance={"policy": "none"}))
+
+    run = tmp_path / "flights" / "run1"
+    with pytest.raises(MavlinkError, match="cannot resolve host"):
+        app(run).open()
+    assert not run.exists() and (tmp_path / "flights").exists()  # only what it made is removed
+    old = tmp_path / "old"
+    (old / "bag").mkdir(parents=True)
+    (old / "config.yaml").write_text("the old flight's config\n")
+    with pytest.raises(LiveError, match="a recording already exists there"):
+        app(old).open()
+    assert (old / "config.yaml").read_text() == "the old flight's config\n" and (old / "bag").is_dir()
