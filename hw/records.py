@@ -49,6 +49,30 @@ def _as_array(name: str, value, shape: tuple, dtype) -> np.ndarray:
     return arr
 
 
+def _as_int_array(name: str, value, shape: tuple, dtype) -> np.ndarray:
+    """:func:`_as_array` for an integer field, refusing what the cast would change: a float with a fraction, NaN/inf or
+    a value outside ``dtype``'s range would otherwise be truncated or wrapped silently (offsets in seconds all became
+    0, ring -1 became 65535). Values already of ``dtype`` are not inspected."""
+    raw = value if isinstance(value, np.ndarray) else np.asarray(value)
+    if raw.dtype != dtype and raw.dtype.kind in "fiu" and raw.size:
+        info = np.iinfo(dtype)
+        if raw.dtype.kind == "f":
+            if not np.all(np.isfinite(raw)):
+                raise RecordError(f"{name}: non-finite value(s); expected {np.dtype(dtype).name} integers")
+            if not np.all(raw == np.trunc(raw)):
+                bad = raw[raw != np.trunc(raw)].flat[0]
+                raise RecordError(
+                    f"{name}: expected {np.dtype(dtype).name} integers, got {raw.dtype} values with a fraction "
+                    f"(e.g. {bad})"
+                )
+        lo, hi = raw.min(), raw.max()
+        if lo < info.min or hi > info.max:
+            raise RecordError(
+                f"{name}: values {lo}..{hi} outside the {np.dtype(dtype).name} range {info.min}..{info.max}"
+            )
+    return _as_array(name, raw, shape, dtype)
+
+
 def _check_finite(name: str, arr: np.ndarray) -> None:
     if not np.all(np.isfinite(arr)):
         bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
@@ -127,9 +151,9 @@ class LidarScan:
         pts = _as_array("LidarScan.points_xyz", self.points_xyz, (-1, 3), np.float64)
         _check_finite("LidarScan.points_xyz", pts)
         n = pts.shape[0]
-        off = _as_array("LidarScan.t_offset_ns", self.t_offset_ns, (-1,), np.int64)
+        off = _as_int_array("LidarScan.t_offset_ns", self.t_offset_ns, (-1,), np.int64)
         inten = _as_array("LidarScan.intensity", self.intensity, (-1,), np.float32)
-        ring = _as_array("LidarScan.ring", self.ring, (-1,), np.uint16)
+        ring = _as_int_array("LidarScan.ring", self.ring, (-1,), np.uint16)
         for name, arr in (("t_offset_ns", off), ("intensity", inten), ("ring", ring)):
             if arr.shape[0] != n:
                 raise RecordError(f"LidarScan.{name}: length {arr.shape[0]} != {n} points")
