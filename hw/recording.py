@@ -257,6 +257,10 @@ def open_recording(
     options: reader-specific options (e.g. ``lidar_model`` for pcaps, ``imu_frame`` for KITTI).
     """
     p = Path(path)
+    for what, names in (("topics", topics), ("kinds", kinds)):
+        if isinstance(names, str | bytes):
+            # a bare string is a sequence of characters: '/imu' asked for topics '/', 'i', 'm', 'u'
+            raise ReaderError(f"{p}: {what} must be a list of names, got the string {names!r} (use [{names!r}])")
     if not p.exists():
         raise FileNotFoundError(f"recording not found: {p}")
     if kinds is not None:
@@ -286,7 +290,7 @@ def open_recording(
     if suffix in (".pcap", ".pcapng"):
         from hw.velodyne import PcapRecording
 
-        return _named(PcapRecording(p, **options), topics)
+        return _named(PcapRecording(p, kinds=kinds, **options), topics)
     if suffix in (".vnbin", ".vn"):
         from hw.vectornav import VectorNavRecording
 

@@ -770,6 +770,7 @@ class PcapRecording(Recording):
         kept in ``position_packets``, all are counted in ``n_position_packets``). Other datagrams are counted as
         skipped.
     Times: the pcap capture time supplies the hour of each packet's top-of-hour timestamp (module docstring).
+    kinds: record kinds to yield, as for the other readers: without "lidar" the recording is empty.
     """
 
     def __init__(
@@ -784,10 +785,12 @@ class PcapRecording(Recording):
         cut_angle_deg: float | None = None,
         ros_azimuth: bool = False,
         batch_packets: int = 256,
+        kinds: Sequence[str] | None = None,
     ) -> None:
         super().__init__(Path(path))
         if not self.path.is_file():
             raise FileNotFoundError(f"pcap not found: {self.path}")
+        self.lidar_wanted = kinds is None or "lidar" in kinds
         self.port = int(port)
         self.position_port = int(position_port)
         self.min_range_m, self.max_range_m = min_range_m, max_range_m
@@ -825,6 +828,8 @@ class PcapRecording(Recording):
         return out
 
     def streams(self) -> list[StreamInfo]:
+        if not self.lidar_wanted:
+            return []
         if self._counts is None:
             from hw.pcap import iter_udp
 
@@ -846,6 +851,8 @@ class PcapRecording(Recording):
         ]
 
     def __iter__(self) -> Iterator[LidarScan]:
+        if not self.lidar_wanted:
+            return
         from hw.pcap import iter_udp
 
         name = self.stream_name

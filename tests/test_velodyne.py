@@ -614,3 +614,22 @@ def test_encoder_grid_starts_at_the_earliest_firing():
     assert abs(got[0] - scan.t_ns) <= 1_000
     assert abs(got[15] - (scan.t_ns + 1_000)) <= 27_648 + 1_000
     assert got[0] - got[15] == 55_296 - 34_560  # laser 15 of the sequence before, laser 0 of the next
+
+
+def test_a_pcap_honours_kinds_like_the_other_readers(shared_data):
+    # before: kinds was not passed to the pcap reader: kinds=["imu"] still yielded every LidarScan
+    path = data_file(shared_data, "lidar_pcap/vlp16.pcap")
+    with open_recording(path, kinds=["imu"]) as rec:
+        assert rec.streams() == [] and list(rec) == []
+    with open_recording(path, kinds=["lidar", "imu"]) as rec:
+        assert [s.kind for s in rec.streams()] == ["lidar"] and len(list(rec)) == 2
+
+
+def test_open_recording_refuses_a_bare_string_for_topics_or_kinds(shared_data):
+    # before: a string was taken character by character ('kinds ['i', 'm', 'u'] unknown', 'topics /, i, m, u ...')
+    path = data_file(shared_data, "lidar_pcap/vlp16.pcap")
+    with pytest.raises(ReaderError, match=r"vlp16.pcap: kinds must be a list of names, got the string 'lidar' "
+                                          r"\(use \['lidar'\]\)"):
+        open_recording(path, kinds="lidar")
+    with pytest.raises(ReaderError, match="vlp16.pcap: topics must be a list of names, got the string 'udp:2368'"):
+        open_recording(path, topics="udp:2368")
