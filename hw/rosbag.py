@@ -809,6 +809,8 @@ class RosbagRecording(Recording):
         t_last, n_at_last, resume_skip = None, 0, 0
         stuck_at, stuck = -1, 0  # failures with no message read in between: a fourth ends the read
         while True:
+            if self._reader is None:  # closed under a live iterator: rosbags would fail as if the file were damaged
+                raise ReaderError(f"{self.path}: recording was closed while it was being read")
             try:
                 with _mcap_bad_chunks_skipped(bad_chunk):
                     conn, t_rec, raw = next(src)
@@ -850,6 +852,8 @@ class RosbagRecording(Recording):
         msgtype = self._all_topics[topic]
         convert = getattr(self, "_conv_" + msgtype.split("/")[-1])
         for _, i, t_rec, raw, mtype in items:
+            if self._reader is None:
+                raise ReaderError(f"{self.path}: recording was closed while it was being read")
             try:
                 msg = self._reader.deserialize(raw, mtype)
             except Exception as err:  # noqa: BLE001 - any serde failure is damage to this one message

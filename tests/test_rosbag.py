@@ -717,3 +717,16 @@ def test_imu_with_a_stamp_field_out_of_range_or_values_beyond_any_imu_is_counted
         assert rec.skipped == {("/imu", "bad messages (DecodeError)"): 2}
         assert "beyond any IMU's range" in rec.last_error
     assert got == [T0 + k * 10_000_000 for k in range(10)] + [T0 + 120_000_000]
+
+
+def test_an_iterator_outliving_its_closed_bag_says_the_bag_was_closed(shared_data):
+    # before: the next read failed like damage: "cannot read past topic /fix message #5 ... KeyError: 4117"
+    with open_recording(data_file(shared_data, "ros_bags/husky_imu_gps.bag")) as rec:
+        it = iter(rec)
+        first = [next(it) for _ in range(100)]
+    assert len(first) == 100
+    with pytest.raises(ReaderError, match="husky_imu_gps.bag: recording was closed while it was being read"):
+        for _ in range(1000):  # records already decoded and queued come first
+            next(it)
+    with pytest.raises(ReaderError, match="husky_imu_gps.bag: recording is closed"):
+        iter(rec)
