@@ -507,6 +507,35 @@ def test_bad_detection_covariances_are_refused_and_rounding_is_not():
     assert with_cov(c).cov_world_m2[1, 0] == c[1, 0]
 
 
+def test_detections_that_are_not_a_sequence_of_detection_are_refused_and_a_generator_is_not_lost():
+    tr = build_tracker(TrackerConfig(kind="cv_kf", confirm_m=1, confirm_n=1))
+    with pytest.raises(TrackingError, match="detections must be a sequence of Detection .* got NoneType"):
+        tr.step(NS, None)
+    with pytest.raises(TrackingError, match="detections must be a sequence of Detection .* got Detection"):
+        tr.step(NS, det(1.0, [0, 0, 1]))
+    with pytest.raises(TrackingError, match="scan t_ns=1000000000, detection 1 is a ndarray, not a Detection"):
+        tr.step(NS, [det(1.0, [0, 0, 1]), np.zeros(3)])  # before: AttributeError 'position_world_m'
+    # before: the checks used a generator up and the tracker saw no detection
+    assert len(tr.step(NS, (d for d in [det(1.0, [0, 0, 1])]))) == 1
+
+
+def test_factor_graph_refuses_a_singular_detection_covariance_before_changing_anything():
+    # A zero covariance is a valid Detection (PSD) and the Kalman filters take it, but the chain whitens by Cholesky:
+    # before, numpy's LinAlgError 'Matrix is not positive definite' came out of the middle of Tracker.step.
+    tr = build_tracker(TrackerConfig(kind="factor_graph"))
+    tr.step(NS, [det(1.0, [0, 0, 1])])
+    flat = Detection(int(1.1 * NS), np.array([0.1, 0, 1.0]), np.diag([0.04, 0.04, 0.0]))
+    with pytest.raises(TrackingError, match=r"detection at t_ns=1100000000 has a covariance that is not positive "
+                                            r"definite \(eigenvalues \[0.0, 0.04, 0.04\] m\^2\)"):
+        tr.step(int(1.1 * NS), [det(1.1, [5, 5, 1]), flat])
+    with pytest.raises(TrackingError, match="not positive definite"):
+        ConstantJerkChain(Detection(NS, np.zeros(3), np.zeros((3, 3))))
+    # the refused scan changed nothing: the same scan with good detections goes through
+    out = tr.step(int(1.1 * NS), [det(1.1, [0.1, 0, 1])])
+    assert [o.track_id for o in out] == [1] and tr.tracks[0].n_updates == 1
+    assert len(build_tracker(TrackerConfig(kind="thesis_kf")).step(flat.t_ns, [flat])) == 1  # the KFs still take it
+
+
 def test_config_rejects_impossible_confirmation():
     with pytest.raises(ValueError, match="confirm_m"):
         TrackerConfig(confirm_m=5, confirm_n=3)

@@ -16,7 +16,7 @@ from pydantic import Field, model_validator
 
 from hw.config_base import StrictConfig
 from saa_perception.tracking.estimators import PredictiveEstimator
-from saa_perception.tracking.factor_graph import DEFAULT_P0_SIGMAS, ConstantJerkChain
+from saa_perception.tracking.factor_graph import DEFAULT_P0_SIGMAS, ConstantJerkChain, check_detection_covariance
 from saa_perception.tracking.filters import ConstantVelocityKF, HoldLastDetection, ThesisKF
 from saa_perception.tracking.hypothesiser import MahalanobisGNN
 from saa_perception.tracking.management import DuplicateMerger, MofNInitiator, TrackDeleter
@@ -137,4 +137,5 @@ def build_tracker(config: TrackerConfig | None = None) -> Tracker:
         horizons_s=cfg.horizons_s,
         path_step_s=cfg.path_step_s,
         path_max_s=cfg.path_max_s,
+        detection_check=check_detection_covariance if cfg.kind == "factor_graph" else None,
     )

@@ -32,7 +32,7 @@ from saa_perception.tracking.base import TrackingError
 from saa_perception.tracking.models import StackedModel, cj_F, cj_Q, scale_matrix
 from saa_perception.types import Detection
 
-__all__ = ["DEFAULT_P0_SIGMAS", "ConstantJerkChain"]
+__all__ = ["DEFAULT_P0_SIGMAS", "ConstantJerkChain", "check_detection_covariance"]
 
 DEFAULT_P0_SIGMAS = (2.0, 0.5, 1.0)  # prior sigmas of a new chain's [v m/s, a m/s^2, j m/s^3] (TrackerConfig.p0_sigmas)
 
@@ -47,6 +47,19 @@ def _whitener(cov: np.ndarray) -> np.ndarray:
     ``W A x - W b``. The python JacobianFactor only takes diagonal noise models, so full covariances go in this way."""
     L = np.linalg.cholesky(cov)
     return np.linalg.solve(L, np.eye(cov.shape[0]))
+
+
+def check_detection_covariance(det: Detection) -> None:
+    """Raise :class:`TrackingError` unless ``det``'s covariance is positive definite: the chain whitens it by its
+    Cholesky factor (a singular one, e.g. all zeros, is a valid :class:`Detection` but no measurement noise)."""
+    try:
+        np.linalg.cholesky(np.asarray(det.cov_world_m2))
+    except np.linalg.LinAlgError as err:
+        raise TrackingError(
+            f"ConstantJerkChain: detection at t_ns={det.t_ns} has a covariance that is not positive definite "
+            f"(eigenvalues {np.round(np.linalg.eigvalsh(det.cov_world_m2), 12).tolist()} m^2); the factor-graph "
+            "tracker needs a non-zero measurement noise in every direction"
+        ) from err
 
 
 class ConstantJerkChain:
@@ -68,6 +81,7 @@ class ConstantJerkChain:
     ) -> None:
         if q <= 0 or lag_s <= 0 or dt0_s <= 0:
             raise TrackingError(f"ConstantJerkChain: q, lag_s and dt0_s must be > 0 (got {q}, {lag_s}, {dt0_s})")
+        check_detection_covariance(det)
         self.q = float(q)
         self._dt0 = float(dt0_s)
         self._D1 = scale_matrix(dt0_s, 4)
@@ -168,6 +182,7 @@ class ConstantJerkChain:
     def update(self, det: Detection) -> float:
         if det.t_ns <= self.t_ns:
             raise TrackingError(f"ConstantJerkChain: detection at t_ns={det.t_ns} not after the chain's {self.t_ns}")
+        check_detection_covariance(det)
         nu, S = self.innovation_cov(det.t_ns, det)
         nis = float(nu @ np.linalg.solve(S, nu))
         dt = (det.t_ns - self.t_ns) * _NS

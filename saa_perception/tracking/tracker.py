@@ -37,6 +37,9 @@ class Tracker:
 
     estimator_factory: builds a track's :class:`.base.StateEstimator` from its first detection.
     horizons_s: prediction horizons (s); path_step_s, path_max_s: the sampled predicted path (s).
+    detection_check: raises :class:`.base.TrackingError` for a detection the estimators cannot take (e.g. the
+    factor-graph chain's :func:`.factor_graph.check_detection_covariance`); run on every detection of a scan before
+    anything changes, so that a refused scan leaves the tracker as it was.
     """
 
     def __init__(
@@ -49,8 +52,10 @@ class Tracker:
         horizons_s: Sequence[float] = (0.5, 1.0, 2.0, 3.0),
         path_step_s: float = 0.5,
         path_max_s: float = 3.0,
+        detection_check: Callable[[Detection], None] | None = None,
     ) -> None:
         self.factory = estimator_factory
+        self.detection_check = detection_check
         self.hypothesiser = hypothesiser or MahalanobisGNN()
         self.initiator = initiator or MofNInitiator()
         self.deleter = deleter or TrackDeleter()
@@ -72,7 +77,13 @@ class Tracker:
                 f"at t_ns={self._t_ns}"
             )
         for k, det in enumerate(detections):
+            if not isinstance(det, Detection):
+                raise TrackingError(
+                    f"Tracker.step: scan t_ns={t_ns}, detection {k} is a {type(det).__name__}, not a Detection"
+                )
             check_detection(det, f"Tracker.step: scan t_ns={t_ns}, detection {k}")
+            if self.detection_check is not None:
+                self.detection_check(det)
             if det.t_ns > t_ns or (self._t_ns is not None and det.t_ns <= self._t_ns):
                 raise TrackingError(
                     f"Tracker.step: detections out of time order: detection {k} at t_ns={det.t_ns} lies outside "
@@ -81,6 +92,13 @@ class Tracker:
 
     def step(self, t_ns: int, detections: Sequence[Detection]) -> list[TrackEstimate]:
         """Process one scan's detections (world frame) at ``t_ns``; return the live tracks' estimates."""
+        if detections is None or isinstance(detections, Detection | str | bytes):
+            raise TrackingError(
+                f"Tracker.step: detections must be a sequence of Detection (empty: none seen), got "
+                f"{type(detections).__name__}"
+            )
+        if not isinstance(detections, Sequence):
+            detections = list(detections)  # a generator would be used up by the checks, its detections lost
         self._check(t_ns, detections)
         t_ns = int(t_ns)
         self._t_ns = t_ns
