@@ -24,6 +24,12 @@ def _vec(name: str, v, n: int) -> np.ndarray:
     return a
 
 
+def _t_ns(name: str, t) -> int:
+    if isinstance(t, bool) or not isinstance(t, int | np.integer):
+        raise RecordError(f"{name} must be integer ns, got {type(t).__name__}")
+    return int(t)
+
+
 def _cov(name: str, c, n: int) -> np.ndarray:
     a = np.array(c, dtype=np.float64)
     if a.shape != (n, n):
@@ -63,9 +69,7 @@ class Detection:
     camera_score: float = float("nan")
 
     def __post_init__(self) -> None:
-        if isinstance(self.t_ns, bool) or not isinstance(self.t_ns, int | np.integer):
-            raise RecordError(f"Detection.t_ns must be integer ns, got {type(self.t_ns).__name__}")
-        object.__setattr__(self, "t_ns", int(self.t_ns))
+        object.__setattr__(self, "t_ns", _t_ns("Detection.t_ns", self.t_ns))
         object.__setattr__(self, "position_world_m", _vec("Detection.position_world_m", self.position_world_m, 3))
         object.__setattr__(self, "cov_world_m2", _cov("Detection.cov_world_m2", self.cov_world_m2, 3))
         object.__setattr__(self, "position_body_m", _vec("Detection.position_body_m", self.position_body_m, 3))
@@ -75,7 +79,7 @@ class Detection:
 
 @dataclass(frozen=True, slots=True)
 class PredictedState:
-    """The intruder's predicted position ``dt_s`` after the track time, with its covariance (world, m / m^2)."""
+    """The intruder's predicted position ``dt_s`` (>= 0) after the track time, with its covariance (world, m / m^2)."""
 
     dt_s: float
     position_m: np.ndarray
@@ -83,7 +87,10 @@ class PredictedState:
     velocity_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "dt_s", float(self.dt_s))
+        dt = float(self.dt_s)
+        if not (np.isfinite(dt) and dt >= 0.0):  # NaN passed the sort check of TrackEstimate.predictions
+            raise RecordError(f"PredictedState.dt_s: must be a finite time >= 0 s after the track's, got {self.dt_s}")
+        object.__setattr__(self, "dt_s", dt)
         object.__setattr__(self, "position_m", _vec("PredictedState.position_m", self.position_m, 3))
         object.__setattr__(self, "cov_pos_m2", _cov("PredictedState.cov_pos_m2", self.cov_pos_m2, 3))
         object.__setattr__(self, "velocity_mps", _vec("PredictedState.velocity_mps", self.velocity_mps, 3))
@@ -111,13 +118,20 @@ class TrackEstimate:
     t_last_detection_ns: int = 0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "t_ns", int(self.t_ns))
+        # int() truncated a float stamp silently (1.7 -> 1) and failed on NaN with Python's own message
+        object.__setattr__(self, "t_ns", _t_ns("TrackEstimate.t_ns", self.t_ns))
+        object.__setattr__(
+            self, "t_last_detection_ns", _t_ns("TrackEstimate.t_last_detection_ns", self.t_last_detection_ns)
+        )
         object.__setattr__(self, "position_m", _vec("TrackEstimate.position_m", self.position_m, 3))
         object.__setattr__(self, "velocity_mps", _vec("TrackEstimate.velocity_mps", self.velocity_mps, 3))
         object.__setattr__(self, "acceleration_mps2", _vec("TrackEstimate.acceleration_mps2", self.acceleration_mps2, 3))
         object.__setattr__(self, "cov_pv", _cov("TrackEstimate.cov_pv", self.cov_pv, 6))
         if self.status not in ("tentative", "confirmed", "coasting"):
             raise RecordError(f"TrackEstimate.status: unknown status {self.status!r}")
+        for k, p in enumerate(self.predictions):
+            if not isinstance(p, PredictedState):
+                raise RecordError(f"TrackEstimate.predictions[{k}]: expected a PredictedState, got {type(p).__name__}")
         dts = [p.dt_s for p in self.predictions]
         if dts != sorted(dts):
             raise RecordError("TrackEstimate.predictions: not sorted by dt_s")

@@ -536,6 +536,30 @@ def test_factor_graph_refuses_a_singular_detection_covariance_before_changing_an
     assert len(build_tracker(TrackerConfig(kind="thesis_kf")).step(flat.t_ns, [flat])) == 1  # the KFs still take it
 
 
+def test_track_estimates_refuse_float_stamps_and_bad_predictions():
+    from hw.errors import RecordError
+    from saa_perception.types import PredictedState, TrackEstimate
+
+    def track(t_ns=NS, preds=(), t_last=NS):
+        return TrackEstimate(1, t_ns, np.zeros(3), np.zeros(3), np.eye(6), predictions=preds, t_last_detection_ns=t_last)
+
+    # before: int() truncated 1.7 s of ns silently, and NaN failed with Python's 'cannot convert float NaN'
+    with pytest.raises(RecordError, match="TrackEstimate.t_ns must be integer ns, got float"):
+        track(t_ns=1.7)
+    with pytest.raises(RecordError, match="TrackEstimate.t_ns must be integer ns, got float"):
+        track(t_ns=float("nan"))
+    with pytest.raises(RecordError, match="TrackEstimate.t_last_detection_ns must be integer ns, got float"):
+        track(t_last=0.5)
+    # before: a NaN horizon passed the sort check (NaN compares false) and a negative one broke predict_position
+    with pytest.raises(RecordError, match="PredictedState.dt_s: must be a finite time >= 0 s after the track's, got nan"):
+        PredictedState(float("nan"), np.zeros(3), np.eye(3))
+    with pytest.raises(RecordError, match="PredictedState.dt_s: .* got -1.0"):
+        PredictedState(-1.0, np.zeros(3), np.eye(3))
+    with pytest.raises(RecordError, match=r"TrackEstimate.predictions\[1\]: expected a PredictedState, got tuple"):
+        track(preds=(PredictedState(0.5, np.zeros(3), np.eye(3)), (1.0, np.zeros(3))))
+    assert track(t_ns=np.int64(NS)).t_ns == NS and type(track(t_ns=np.int64(NS)).t_ns) is int
+
+
 def test_config_rejects_impossible_confirmation():
     with pytest.raises(ValueError, match="confirm_m"):
         TrackerConfig(confirm_m=5, confirm_n=3)
