@@ -27,7 +27,7 @@ and a return that turns into an intruder still beside or ahead waits until it is
 from __future__ import annotations
 
 import enum
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -60,7 +60,8 @@ class Reason(enum.StrEnum):
 class NavState:
     """Ownship navigation estimate: world-ENU position (m), velocity (m/s), yaw (rad, ENU) at ``t_ns``.
 
-    ``valid`` is the navigation filter's own health flag; an invalid estimate makes guidance hold.
+    ``valid`` is the navigation filter's own health flag (a bool); an invalid estimate makes guidance hold.
+    ``yaw_rad`` None: no heading (no yaw-rate command); otherwise finite.
     """
 
     t_ns: int
@@ -81,6 +82,16 @@ class NavState:
                 raise RecordError(f"NavState.{name}: non-finite value(s)")
             a.flags.writeable = False
             object.__setattr__(self, name, a)
+        if self.yaw_rad is not None:
+            # a NaN yaw became a NaN yaw-rate setpoint; a string failed deep in the follower
+            if isinstance(self.yaw_rad, bool) or not isinstance(self.yaw_rad, int | float | np.integer | np.floating):
+                raise RecordError(f"NavState.yaw_rad: expected a number (rad) or None, got {type(self.yaw_rad).__name__}")
+            if not np.isfinite(self.yaw_rad):
+                raise RecordError(f"NavState.yaw_rad: non-finite value {self.yaw_rad}")
+            object.__setattr__(self, "yaw_rad", float(self.yaw_rad))
+        if not isinstance(self.valid, bool | np.bool_):  # valid="no" was truthy: a valid estimate
+            raise RecordError(f"NavState.valid: expected a bool, got {type(self.valid).__name__}")
+        object.__setattr__(self, "valid", bool(self.valid))
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,9 +162,27 @@ class Guidance:
         """One setpoint at ``t_ns`` from the navigation estimate and the tracker output of ``tracks_t_ns``.
 
         ``tracks`` None (or a tracker output older than ``track_timeout_s``) means no track data: the avoiding
-        policies hold. An empty sequence means the tracker ran and sees nobody.
+        policies hold. An empty sequence means the tracker ran and sees nobody. Times are integer ns.
         """
         cfg = self.cfg
+        for name, t in (("t_ns", t_ns), ("tracks_t_ns", tracks_t_ns)):
+            # int() truncated a float stamp; a NaN tracks_t_ns compared as fresh track data (no hold)
+            if (t is not None or name == "t_ns") and (isinstance(t, bool) or not isinstance(t, int | np.integer)):
+                raise GuidanceError(f"Guidance.step: {name} must be integer ns, got {type(t).__name__}")
+        if nav is not None and not isinstance(nav, NavState):
+            raise GuidanceError(
+                f"Guidance.step: nav must be a saa_guidance.guidance.NavState or None, got {type(nav).__name__} "
+                "(from a localizer state: NavState(s.t_ns, s.position_m, s.v_world_mps, yaw_rad, valid))"
+            )
+        if tracks is not None:
+            if isinstance(tracks, TrackEstimate) or not isinstance(tracks, Iterable):
+                raise GuidanceError(
+                    f"Guidance.step: tracks must be a sequence of TrackEstimate or None, got {type(tracks).__name__}"
+                )
+            tracks = list(tracks)
+            for k, tr in enumerate(tracks):
+                if not isinstance(tr, TrackEstimate):
+                    raise GuidanceError(f"Guidance.step: tracks[{k}] is a {type(tr).__name__}, not a TrackEstimate")
         t_ns = int(t_ns)
         if self._last_t_ns is not None and t_ns <= self._last_t_ns:
             raise GuidanceError(f"Guidance.step: time must increase, got t_ns={t_ns} after {self._last_t_ns}")

@@ -190,3 +190,38 @@ def test_nav_state_checks_its_fields():
         NavState(0, np.zeros(3), np.array([np.nan, 0, 0]))
     with pytest.raises(RecordError, match="NavState.t_ns must be integer ns, got float"):
         NavState(0.5, np.zeros(3), np.zeros(3))
+
+
+def test_nav_state_refuses_a_nan_or_non_numeric_yaw_and_a_non_bool_valid():
+    # before: a NaN yaw became a NaN yaw-rate setpoint, and valid="no" (truthy) counted as a valid estimate
+    with pytest.raises(RecordError, match="NavState.yaw_rad: non-finite value nan"):
+        NavState(0, np.zeros(3), np.zeros(3), float("nan"))
+    with pytest.raises(RecordError, match=r"NavState.yaw_rad: expected a number \(rad\) or None, got str"):
+        NavState(0, np.zeros(3), np.zeros(3), "0.1")
+    with pytest.raises(RecordError, match="NavState.valid: expected a bool, got str"):
+        NavState(0, np.zeros(3), np.zeros(3), 0.0, "no")
+    assert NavState(0, np.zeros(3), np.zeros(3), np.float32(0.5), np.bool_(False)).valid is False
+    assert NavState(0, np.zeros(3), np.zeros(3)).yaw_rad is None
+
+
+def test_guidance_step_refuses_float_stamps_and_inputs_of_the_wrong_type():
+    from saa_nav.states import Health, NavStateEstimate
+    from saa_perception.types import TrackEstimate
+
+    g = Guidance(_mission(), GuidanceConfig(policy="predictive"))
+    # before: int() truncated a float t_ns, and a NaN tracks_t_ns compared as fresh track data: following, no hold
+    with pytest.raises(GuidanceError, match="Guidance.step: t_ns must be integer ns, got float"):
+        g.step(0.5, _nav(0), [], 0)
+    with pytest.raises(GuidanceError, match="Guidance.step: tracks_t_ns must be integer ns, got float"):
+        g.step(0, _nav(0), [], float("nan"))
+    # before: AttributeError ('NavStateEstimate' object has no attribute 'valid', 'ndarray' ... 'confirmed')
+    est = NavStateEstimate(0, np.eye(4), np.zeros(3), None, Health.OK)
+    with pytest.raises(GuidanceError, match="nav must be a saa_guidance.guidance.NavState or None, got NavStateEstimate"):
+        g.step(0, est, [], 0)
+    track = TrackEstimate(1, 0, np.array([30.0, 0, 10]), np.zeros(3), np.eye(6), status="confirmed")
+    with pytest.raises(GuidanceError, match="tracks must be a sequence of TrackEstimate or None, got TrackEstimate"):
+        g.step(0, _nav(0), track, 0)
+    with pytest.raises(GuidanceError, match=r"tracks\[1\] is a ndarray, not a TrackEstimate"):
+        g.step(0, _nav(0), [track, np.zeros(3)], 0)
+    # nothing refused changed the guidance: the first good step goes through, numpy ints and a generator too
+    assert g.step(np.int64(0), _nav(0), (t for t in [track]), np.int64(0)).reason != Reason.HOLDING
