@@ -92,13 +92,20 @@ class CubicSplineTrajectory:
         stretched until the spline's acceleration stays within it (None: times purely from the average speed).
         start_velocity_mps: initial velocity (default rest).
         """
-        W = np.asarray(waypoints_m, dtype=np.float64)
+        try:
+            W = np.asarray(waypoints_m, dtype=np.float64)
+        except (TypeError, ValueError) as err:  # ragged rows, text
+            raise ConfigError(f"from_waypoints: waypoints must be (M>=2, 3) metres: {err}") from err
         if W.ndim != 2 or W.shape[1] != 3 or W.shape[0] < 2:
             raise ConfigError(f"from_waypoints: waypoints must be (M>=2, 3), got shape {W.shape}")
         if not np.all(np.isfinite(W)):
             raise ConfigError("from_waypoints: non-finite waypoint")
-        if not avg_speed_mps > 0:
-            raise ConfigError(f"from_waypoints: avg_speed_mps must be > 0, got {avg_speed_mps}")
+        avg_speed_mps = _positive("from_waypoints: avg_speed_mps", avg_speed_mps)
+        if max_segment_m is not None:
+            max_segment_m = _positive("from_waypoints: max_segment_m", max_segment_m)  # 0 / NaN: OverflowError, < 0: ignored
+        if max_accel_mps2 is not None:
+            # <= 0 or NaN: segments were stretched 60 times by 10 % (a 25 s mission took 51 min)
+            max_accel_mps2 = _positive("from_waypoints: max_accel_mps2", max_accel_mps2)
         legs = np.diff(W, axis=0)
         leg_len = np.linalg.norm(legs, axis=1)
         if np.any(leg_len < 1e-6):
@@ -109,7 +116,10 @@ class CubicSplineTrajectory:
         V = np.zeros_like(W)
         V[1:-1] = avg_speed_mps * 0.5 * (u[:-1] + u[1:])
         if start_velocity_mps is not None:
-            V[0] = np.asarray(start_velocity_mps, dtype=np.float64).reshape(3)
+            v0 = np.asarray(start_velocity_mps, dtype=np.float64)
+            if v0.shape != (3,):
+                raise ConfigError(f"from_waypoints: start_velocity_mps must have shape (3,), got {v0.shape}")
+            V[0] = v0
         P_list, V_list = [W[0]], [V[0]]
         for i in range(len(legs)):
             n_sub = 1 if max_segment_m is None else max(1, int(np.ceil(leg_len[i] / max_segment_m)))
@@ -129,7 +139,11 @@ class CubicSplineTrajectory:
     @classmethod
     def from_boundary(cls, p0, v0, p1, v1, duration_s: float, *, t0_s: float = 0.0) -> CubicSplineTrajectory:
         """One segment from (p0, v0) at t0_s to (p1, v1) at t0_s + duration_s (eq. 4.2), e.g. a return re-plan."""
-        return cls([t0_s, t0_s + float(duration_s)], np.stack([p0, p1]), np.stack([v0, v1]))
+        try:
+            P, V = np.stack([p0, p1]), np.stack([v0, v1])
+        except ValueError as err:  # numpy's 'all input arrays must have the same shape'
+            raise ConfigError(f"from_boundary: p0, v0, p1, v1 must each be 3 numbers: {err}") from err
+        return cls([t0_s, t0_s + float(duration_s)], P, V)
 
     # ----------------------------------------------------------------------------------------------- queries
     @property
@@ -194,19 +208,37 @@ class CubicSplineTrajectory:
         return 6.0 * self.coeffs[i][..., 3, :]
 
     def dense(self, step_s: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
-        """Times (K,) and positions (K, 3) sampled every ``step_s`` from start to end (for path distances)."""
+        """Times (K,) and positions (K, 3) sampled every ``step_s`` (> 0) from start to end (for path distances)."""
+        _positive("dense: step_s", step_s)
         n = max(2, int(np.ceil((self.t_end_s - self.t_start_s) / step_s)) + 1)
         t = np.linspace(self.t_start_s, self.t_end_s, n)
         return t, self.sample(t)[0]
 
     def closest_time(self, point_m, t_lo_s: float, t_hi_s: float, step_s: float = 0.05) -> float:
-        """Time in [t_lo_s, t_hi_s] whose position is closest to ``point_m`` (grid search, resolution step_s)."""
+        """Time in [t_lo_s, t_hi_s] whose position is closest to ``point_m`` (grid search, resolution step_s > 0)."""
+        if not step_s > 0:  # one comparison: guidance calls this every step
+            _positive("closest_time: step_s", step_s)
         lo, hi = max(t_lo_s, self.t_start_s), min(t_hi_s, self.t_end_s)
         if hi <= lo:
             return float(np.clip(t_lo_s, self.t_start_s, self.t_end_s))
         t = np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / step_s)) + 1))
         d2 = np.sum((self.sample(t)[0] - np.asarray(point_m, dtype=np.float64)) ** 2, axis=1)
         return float(t[int(np.argmin(d2))])
+
+
+def _positive(name: str, value) -> float:
+    """``value`` as a finite float > 0, or :class:`ConfigError` naming it."""
+    try:
+        if isinstance(value, str | bytes | bool):
+            raise TypeError(type(value).__name__)
+        v = float(value)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{name} must be a number > 0, got {value!r}") from err
+    if not np.isfinite(v):
+        raise ConfigError(f"{name} must be finite, got {value}")
+    if not v > 0.0:
+        raise ConfigError(f"{name} must be > 0, got {value}")
+    return v
 
 
 def _stretch_for_accel(P: np.ndarray, V: np.ndarray, T: np.ndarray, a_max: float) -> np.ndarray:

@@ -75,6 +75,43 @@ def test_bad_waypoints_raise_one_clear_error(waypoints, speed, message):
         CubicSplineTrajectory.from_waypoints(waypoints, speed)
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        # before: segments stretched 60 times by 10 % without error (the 25 s, 50 m mission took 51 min)
+        ({"max_accel_mps2": 0.0}, "from_waypoints: max_accel_mps2 must be > 0, got 0.0"),
+        ({"max_accel_mps2": -2.0}, "from_waypoints: max_accel_mps2 must be > 0, got -2.0"),
+        ({"max_accel_mps2": float("nan")}, "from_waypoints: max_accel_mps2 must be finite, got nan"),
+        # before: OverflowError / ValueError from int(); a negative one was ignored (no intermediate points)
+        ({"max_segment_m": 0.0}, "from_waypoints: max_segment_m must be > 0, got 0.0"),
+        ({"max_segment_m": -5.0}, "from_waypoints: max_segment_m must be > 0, got -5.0"),
+        ({"max_segment_m": float("nan")}, "from_waypoints: max_segment_m must be finite, got nan"),
+        # before: 'non-finite knot time' (inf), TypeError (str), numpy's 'truth value ... ambiguous' (array)
+        ({"avg_speed_mps": float("inf")}, "from_waypoints: avg_speed_mps must be finite, got inf"),
+        ({"avg_speed_mps": "2"}, "from_waypoints: avg_speed_mps must be a number > 0, got '2'"),
+        ({"avg_speed_mps": np.array([1.0, 2.0])}, "from_waypoints: avg_speed_mps must be a number > 0"),
+        # before: numpy's 'cannot reshape array of size 2 into shape (3,)'
+        ({"start_velocity_mps": [1.0, 0.0]}, "from_waypoints: start_velocity_mps must have shape (3,), got (2,)"),
+        # before: numpy's 'setting an array element with a sequence'
+        ({"waypoints_m": [[0, 0, 0], [1, 1]]}, "from_waypoints: waypoints must be (M>=2, 3) metres: setting an array"),
+    ],
+)
+def test_bad_mission_options_raise_one_clear_error(kwargs, message):
+    args = {"waypoints_m": [[0, 0, 10], [50, 0, 10]], "avg_speed_mps": 2.0, **kwargs}
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        CubicSplineTrajectory.from_waypoints(**args)
+
+
+def test_spline_helpers_refuse_a_non_positive_step_and_bad_boundary_shapes():
+    tr = _mission()
+    with pytest.raises(ConfigError, match="dense: step_s must be > 0, got 0"):  # before: ZeroDivisionError
+        tr.dense(0)
+    with pytest.raises(ConfigError, match="closest_time: step_s must be > 0, got 0"):  # before: ZeroDivisionError
+        tr.closest_time([1.0, 0, 10], 0.0, 10.0, step_s=0)
+    with pytest.raises(ConfigError, match="from_boundary: p0, v0, p1, v1 must each be 3 numbers"):
+        CubicSplineTrajectory.from_boundary([0, 0], [0, 0, 0], [1, 0, 0], [0, 0, 0], 1.0)
+
+
 def test_hermite_rejects_non_positive_duration():
     with pytest.raises(ConfigError, match="duration_s must be > 0, got 0"):
         hermite_coefficients(np.zeros(3), np.zeros(3), np.ones(3), np.zeros(3), 0)
