@@ -83,11 +83,19 @@ class LocalizationResult:
     skipped: dict[str, int] = field(default_factory=dict)
     reinitializations: int = 0
 
+    def states(self, kind: str = "scan") -> list[NavStateEstimate]:
+        """The states of one kind: "scan", "imu" or "keyframe"."""
+        # Any other kind used to give the IMU-rate states silently (a typo, or "keyframe", read the wrong list).
+        lists = {"scan": self.scan_states, "imu": self.imu_states, "keyframe": self.keyframe_states}
+        if kind not in lists:
+            raise ValueError(f"LocalizationResult: kind must be one of {', '.join(lists)}, got {kind!r}")
+        return lists[kind]
+
     def positions_m(self, kind: str = "scan") -> np.ndarray:
-        """(N, 3) positions of the per-scan (``kind="scan"``) or IMU-rate (``"imu"``) states."""
-        states = self.scan_states if kind == "scan" else self.imu_states
-        return np.array([s.position_m for s in states]).reshape(-1, 3)
+        """(N, 3) positions (m, world) of the per-scan (``kind="scan"``), IMU-rate (``"imu"``) or IMU-only keyframe
+        (``"keyframe"``) states."""
+        return np.array([s.position_m for s in self.states(kind)]).reshape(-1, 3)
 
     def times_ns(self, kind: str = "scan") -> np.ndarray:
-        states = self.scan_states if kind == "scan" else self.imu_states
-        return np.array([s.t_ns for s in states], dtype=np.int64)
+        """(N,) int64 times (ns) of the states of ``kind`` (as :meth:`positions_m`)."""
+        return np.array([s.t_ns for s in self.states(kind)], dtype=np.int64)

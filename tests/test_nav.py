@@ -382,3 +382,22 @@ def test_fused_map_is_held_to_its_point_budget_nearest_points_kept():
         T[0, 3] = 0.7 * k
         unbounded.integrate(RegistrationResult(T, T, facade, facade, facade.shape[0]), T, update_threshold=False)
     assert unbounded.local_map.point_cloud().shape[0] > 2 * budget and unbounded.map_trims == 0
+
+
+def test_localization_result_refuses_an_unknown_kind_instead_of_giving_the_imu_states():
+    from saa_nav import Health, LocalizationResult, NavStateEstimate
+
+    def state(t_ns, x, kind):
+        T = np.eye(4)
+        T[0, 3] = x
+        return NavStateEstimate(t_ns, T, np.zeros(3), None, Health.OK, kind)
+
+    res = LocalizationResult("fused", scan_states=[state(1, 1.0, "scan")], imu_states=[state(2, 2.0, "imu")],
+                             keyframe_states=[state(3, 3.0, "keyframe")])
+    # before: every kind but "scan" read imu_states, so "keyframe" (or a typo) gave the IMU-rate states
+    assert res.positions_m("keyframe")[:, 0].tolist() == [3.0] and res.times_ns("keyframe").tolist() == [3]
+    assert res.positions_m("imu")[:, 0].tolist() == [2.0] and res.times_ns().tolist() == [1]
+    with pytest.raises(ValueError, match="LocalizationResult: kind must be one of scan, imu, keyframe, got 'imus'"):
+        res.positions_m("imus")
+    with pytest.raises(ValueError, match="kind must be one of scan, imu, keyframe, got 'Scan'"):
+        res.times_ns("Scan")
