@@ -197,6 +197,11 @@ class Localizer:
         if self._state_t_ns is not None and scan.t_end_ns <= self._state_t_ns:
             self.skipped.skip("lidar", "scans older than the newest state")
             return []
+        if scan.n_points and not self._any_point_in_range(scan):
+            # Nothing for KISS-ICP to register (a covered window, every return inside the airframe radius): skipped
+            # like an empty scan. Registering it raised NavError and ended the run (lidar_only carries on).
+            self.skipped.skip("lidar", "scans with no point inside the range limits")
+            return []
         if not self._scan_in_order(scan):
             return []
         self._pending.append(scan)
@@ -220,6 +225,19 @@ class Localizer:
             self.skipped.skip("imu", "scans bridged without IMU")
             out.extend(self._handle_scan(old))
         return out
+
+    def _any_point_in_range(self, scan: LidarScan) -> bool:
+        """Whether a point lies strictly inside (kiss.min_range_m, kiss.max_range_m), KISS-ICP's own range filter (it
+        filters after deskewing, which moves points by the motion within the sweep: a scan whose points all sit
+        within that of a limit can still end empty, and then registration raises NavError as before)."""
+        k = self.cfg.kiss
+        lo, hi = k.min_range_m**2, k.max_range_m**2
+        p = scan.points_xyz
+        for part in (p[:1024], p[1024:]):  # a usual scan answers on its first points
+            d2 = np.einsum("ij,ij->i", part, part)
+            if np.any((d2 > lo) & (d2 < hi)):
+                return True
+        return False
 
     def _integrate(self, acc: np.ndarray, gyr: np.ndarray, dt_ns: int) -> None:
         if dt_ns > 0:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from test_nav_synth import FlightSpec, make_flight, truth_T, umeyama_ate
 
-from hw.records import GnssFix, ImuSample
+from hw.records import GnssFix, ImuSample, LidarScan
 from saa_nav import Health, Localizer, NavConfig
 
 # The synthetic world frame starts at the body pose at t = 0: R = I, p = (0, 0, 1); the localizer's world is the
@@ -187,6 +187,21 @@ def test_damaged_imu_stream_duplicates_out_of_order_and_gap(basic):
     _, _, err = _errors(res, spec)
     assert np.max(err) < 0.25
     assert _ate(res, spec) < 1.5 * _ate(fused, spec) + 0.02
+
+
+def test_a_scan_with_no_point_inside_the_range_limits_is_skipped_not_fatal(basic):
+    # A covered window or a sensor that returns only from the airframe: every point inside kiss.min_range_m. Before,
+    # the fused mode raised NavError('no points left after range filtering') and the run ended; lidar_only went on.
+    spec, recs, fused, _ = basic
+    scans = [r for r in recs if isinstance(r, LidarScan)]
+    bad = scans[len(scans) // 2]
+    near = LidarScan(bad.t_ns, bad.points_xyz * (0.5 / np.linalg.norm(bad.points_xyz, axis=1))[:, None],
+                     bad.t_offset_ns, bad.intensity, bad.ring)
+    res = Localizer(NavConfig(), "fused").run([near if r is bad else r for r in recs])
+    assert res.skipped["lidar: scans with no point inside the range limits"] == 1
+    assert len(res.scan_states) == len(fused.scan_states) - 1 and res.reinitializations == 0
+    _, _, err = _errors(res, spec)
+    assert np.max(err) < 0.25
 
 
 def test_divergence_triggers_a_reinitialisation_that_keeps_the_world_frame():
