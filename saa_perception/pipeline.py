@@ -34,7 +34,7 @@ from hw.records import CameraFrame, LidarScan
 from saa_perception.camera_confirm import CameraConfirmation, CameraConfirmer
 from saa_perception.config import PerceptionConfig
 from saa_perception.detection import IntruderDetector
-from saa_perception.tracking import TrackerConfig, build_tracker
+from saa_perception.tracking import TrackerConfig, TrackingError, build_tracker
 from saa_perception.types import Detection, TrackEstimate
 
 __all__ = ["DelayedStaticMap", "IntruderPipeline", "PerceptionStep"]
@@ -117,6 +117,7 @@ class IntruderPipeline:
         self._n_emitted = 0  # running index of the detections handed out
         self._pending: deque[tuple[int, Detection]] = deque()
         self._stream_ns: int | None = None
+        self._last_end_ns: int | None = None  # end of the last scan stepped
 
     def add_camera_frame(
         self, frame: CameraFrame, T_world_body: np.ndarray
@@ -152,9 +153,18 @@ class IntruderPipeline:
         """Detect in ``scan`` (pose of the lidar at the scan, 4x4) and update the tracks; the scan then feeds the map.
 
         Detections keep their own stamps (the median firing time of their points); the tracker steps at the scan's
-        end. An empty scan only advances the tracker (coasting).
+        end. An empty scan only advances the tracker (coasting). A scan that is not a LidarScan, or does not end after
+        the previous one, is refused before the detector, the map or the tracker changes.
         """
+        if not isinstance(scan, LidarScan):
+            raise TrackingError(f"IntruderPipeline.step: expected a LidarScan, got {type(scan).__name__}")
         t = scan.t_end_ns
+        if self._last_end_ns is not None and t <= self._last_end_ns:
+            # the tracker refused it too, but only after the detector's memory and the static map had taken it
+            raise TrackingError(
+                f"IntruderPipeline.step: scans out of time order: scan ending at t_ns={t} is not after the previous "
+                f"scan's end at t_ns={self._last_end_ns}"
+            )
         dets: list[Detection] = []
         if scan.n_points:
             smap = self.map.points if self.map.points.shape[0] else None
@@ -180,6 +190,7 @@ class IntruderPipeline:
             self._late_verdicts([(d, v) for d, v in decided if v.index < first])
             to_track = [now.get(k, d) for k, d in enumerate(dets)]
         tracks = self.tracker.step(t, to_track)
+        self._last_end_ns = t
         self._n_emitted += len(dets)
         return PerceptionStep(t, dets, tracks, decided)
 

@@ -263,3 +263,23 @@ def test_a_hovering_intruder_stays_out_of_the_pipelines_static_map():
     assert pipe.map.points.shape[0] > 1000  # the ground did go into the map
     assert np.min(np.linalg.norm(pipe.map.points - hover, axis=1)) > 1.0  # the drone did not
     assert first is not None and first >= 10.0, f"first confirmed track {first} m ahead"
+
+
+def test_the_pipeline_refuses_an_out_of_order_scan_before_the_detector_or_map_take_it():
+    from saa_perception.pipeline import IntruderPipeline
+    from saa_perception.tracking import TrackingError
+
+    pipe = IntruderPipeline(T_body_lidar=np.eye(4), map_delay_scans=0)
+    s1, T1 = vlp16_scan((0, 0, 2), STREET, t_ns=2_000_000_000)
+    pipe.step(s1, T1)
+    n_map, n_scans = pipe.map.points.shape[0], pipe.detector._scan_index
+    s0, T0 = vlp16_scan((5, 5, 2), STREET, t_ns=1_000_000_000)
+    # before: the tracker refused it, but only after the detector's memory and the static map had taken the scan
+    with pytest.raises(TrackingError, match=r"IntruderPipeline.step: scans out of time order: scan ending at "
+                                            r"t_ns=\d+ is not after the previous scan's end at t_ns=\d+"):
+        pipe.step(s0, T0)
+    assert pipe.map.points.shape[0] == n_map and pipe.detector._scan_index == n_scans
+    with pytest.raises(TrackingError, match="IntruderPipeline.step: expected a LidarScan, got ndarray"):
+        pipe.step(s1.points_xyz, T1)  # before: AttributeError 't_end_ns'
+    s2, T2 = vlp16_scan((0, 0, 2), STREET, t_ns=2_100_000_000, seed=1)
+    assert pipe.step(s2, T2).t_ns == s2.t_end_ns
