@@ -11,7 +11,9 @@ from __future__ import annotations
 import yaml
 from pydantic import BaseModel, ConfigDict, model_validator
 
-__all__ = ["StrictConfig", "load_yaml"]
+from hw.errors import ConfigError
+
+__all__ = ["StrictConfig", "load_yaml", "require_config"]
 
 
 class StrictConfig(BaseModel):
@@ -47,6 +49,20 @@ def _over(default: BaseModel, value: dict) -> dict:
         d = out.get(k)
         out[k] = _over(d, v) if isinstance(d, BaseModel) and isinstance(v, dict) else v
     return out
+
+
+def require_config(where: str, value, cls: type[BaseModel]):
+    """``value`` when it is a ``cls``, ``cls()`` (the defaults) when it is None; else :class:`ConfigError` naming the
+    argument (another section or the whole tree failed later with an AttributeError, and ``{}`` meant the defaults)."""
+    if value is None:
+        return cls()
+    if isinstance(value, cls):
+        return value
+    section = None
+    if isinstance(value, BaseModel):  # the whole tree handed over: say which section to pass
+        section = next((n for n in type(value).model_fields if isinstance(getattr(value, n, None), cls)), None)
+    hint = f" (a whole configuration tree? pass its .{section})" if section else ""
+    raise ConfigError(f"{where}: expected a {cls.__name__} or None, got {type(value).__name__}{hint}")
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):

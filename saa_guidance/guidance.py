@@ -32,6 +32,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from hw.config_base import require_config
 from hw.errors import RecordError, SaaError
 from saa_guidance.config import GuidanceConfig
 from saa_guidance.follower import CommandShaper, PathFollower, clip_velocity
@@ -122,7 +123,12 @@ class Guidance:
     """Mission following with the configured avoidance policy (``cfg.policy``); see the module docstring."""
 
     def __init__(self, mission: CubicSplineTrajectory, cfg: GuidanceConfig | None = None) -> None:
-        self.cfg = cfg or GuidanceConfig()
+        self.cfg = require_config("Guidance: cfg", cfg, GuidanceConfig)
+        if not isinstance(mission, CubicSplineTrajectory):
+            raise GuidanceError(
+                f"Guidance: mission must be a CubicSplineTrajectory (e.g. CubicSplineTrajectory.from_waypoints), got "
+                f"{type(mission).__name__}"
+            )
         self.mission = mission
         self.follower = PathFollower(self.cfg.follower, self.cfg.limits)
         self.shaper = CommandShaper(self.cfg.limits)

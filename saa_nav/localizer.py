@@ -28,6 +28,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from hw.config_base import require_config
 from hw.recording import SkipCounter
 from hw.records import CameraFrame, GnssFix, ImuSample, LidarScan, PoseStamped
 from saa_nav.config import NavConfig
@@ -67,7 +68,7 @@ class Localizer:
     def __init__(self, config: NavConfig | None = None, mode: str = "fused") -> None:
         if mode not in MODES:
             raise NavError(f"Localizer: mode must be one of {', '.join(MODES)}, got {mode!r}")
-        self.cfg = config if config is not None else NavConfig()
+        self.cfg = require_config("Localizer: config", config, NavConfig)
         self.mode = mode
         self.T_body_lidar = self.cfg.body_from_lidar()
         self.T_lidar_body = np.linalg.inv(self.T_body_lidar)

@@ -39,6 +39,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from hw.config_base import require_config
 from hw.records import LidarScan, RecordError, check_transform
 from saa_perception.config import PerceptionConfig, PerceptionError
 from saa_perception.segmentation import Segmentation, VoxelSegmenter
@@ -139,7 +140,7 @@ class IntruderDetector:
     """
 
     def __init__(self, config: PerceptionConfig | None = None, T_body_lidar: np.ndarray | None = None):
-        self.config = config or PerceptionConfig()
+        self.config = require_config("IntruderDetector: config", config, PerceptionConfig)
         self.segmenter = VoxelSegmenter(self.config.segmentation)
         if T_body_lidar is None:
             from hw.rig import RigConfig

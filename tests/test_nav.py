@@ -401,3 +401,33 @@ def test_localization_result_refuses_an_unknown_kind_instead_of_giving_the_imu_s
         res.positions_m("imus")
     with pytest.raises(ValueError, match="kind must be one of scan, imu, keyframe, got 'Scan'"):
         res.times_ns("Scan")
+
+
+def test_a_config_of_the_wrong_type_is_refused_naming_the_section_to_pass():
+    # before: AttributeError ('SaaConfig' object has no attribute 'body_from_lidar' / 'follower' / 'kind'), and
+    # Guidance(mission, {}) flew the defaults
+    from eval.config import SaaConfig
+    from saa_guidance.guidance import Guidance, GuidanceError
+    from saa_guidance.spline import CubicSplineTrajectory
+    from saa_perception.detection import IntruderDetector
+    from saa_perception.tracking import build_tracker
+
+    root = SaaConfig()
+    with pytest.raises(ConfigError, match=r"Localizer: config: expected a NavConfig or None, got SaaConfig \(a whole "
+                                          r"configuration tree\? pass its .nav\)"):
+        Localizer(root)
+    mission = CubicSplineTrajectory.from_waypoints([[0, 0, 10], [10, 0, 10]], 2.0)
+    with pytest.raises(ConfigError, match=r"Guidance: cfg: expected a GuidanceConfig or None, got SaaConfig .* .guidance"):
+        Guidance(mission, root)
+    with pytest.raises(ConfigError, match="Guidance: cfg: expected a GuidanceConfig or None, got dict"):
+        Guidance(mission, {})
+    with pytest.raises(GuidanceError, match="Guidance: mission must be a CubicSplineTrajectory .* got list"):
+        Guidance([[0, 0, 10], [10, 0, 10]])
+    with pytest.raises(ConfigError, match=r"build_tracker: config: expected a TrackerConfig or None, got SaaConfig .* "
+                                          r"pass its .tracker"):
+        build_tracker(root)
+    with pytest.raises(ConfigError, match="IntruderDetector: config: expected a PerceptionConfig or None, got dict"):
+        IntruderDetector({"detection": {}})
+    # the sections themselves, and None, work as before
+    assert Localizer(root.nav).cfg is root.nav and Guidance(mission, None).cfg == root.guidance
+    assert build_tracker(root.tracker) is not None and IntruderDetector(root.perception).config is root.perception

@@ -14,7 +14,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from hw.config_base import StrictConfig
+from hw.config_base import StrictConfig, require_config
 from saa_perception.tracking.estimators import PredictiveEstimator
 from saa_perception.tracking.factor_graph import DEFAULT_P0_SIGMAS, ConstantJerkChain, check_detection_covariance
 from saa_perception.tracking.filters import ConstantVelocityKF, HoldLastDetection, ThesisKF
@@ -105,7 +105,7 @@ class TrackerConfig(StrictConfig):
 
 def build_tracker(config: TrackerConfig | None = None) -> Tracker:
     """Assemble the tracker of ``config.kind``."""
-    cfg = config or TrackerConfig()
+    cfg = require_config("build_tracker: config", config, TrackerConfig)
     if cfg.kind == "factor_graph":
 
         def factory(det):
