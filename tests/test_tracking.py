@@ -560,6 +560,30 @@ def test_track_estimates_refuse_float_stamps_and_bad_predictions():
     assert track(t_ns=np.int64(NS)).t_ns == NS and type(track(t_ns=np.int64(NS)).t_ns) is int
 
 
+def test_reading_the_tracker_config_imports_neither_gtsam_nor_scipy_stats_or_optimize():
+    # before: importing TrackerConfig (eval.config does, for every command) loaded GTSAM, scipy.stats and
+    # scipy.optimize through the estimators: about a second of the 1.8 s eval.config took
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import eval.config\n"
+        "from saa_perception.tracking import TrackerConfig, TrackingError\n"
+        "heavy = sorted(m for m in ('gtsam', 'scipy.stats', 'scipy.optimize') if m in sys.modules)\n"
+        "assert not heavy, heavy\n"
+        "from saa_perception.tracking import ConstantJerkChain, Tracker, build_tracker\n"
+        "assert isinstance(build_tracker(TrackerConfig()), Tracker) and 'gtsam' in sys.modules\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    import saa_perception.tracking as tracking
+
+    with pytest.raises(AttributeError, match="has no attribute 'Trakcer'"):
+        tracking.Trakcer  # noqa: B018 - a misspelt name still fails
+    assert set(tracking.__all__) <= set(dir(tracking))
+
+
 def test_config_rejects_impossible_confirmation():
     with pytest.raises(ValueError, match="confirm_m"):
         TrackerConfig(confirm_m=5, confirm_n=3)

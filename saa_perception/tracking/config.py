@@ -10,18 +10,15 @@ Kinds (all behind the same management, so they see the same gating, confirmation
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import Field, model_validator
 
 from hw.config_base import StrictConfig, require_config
-from saa_perception.tracking.estimators import PredictiveEstimator
-from saa_perception.tracking.factor_graph import DEFAULT_P0_SIGMAS, ConstantJerkChain, check_detection_covariance
-from saa_perception.tracking.filters import ConstantVelocityKF, HoldLastDetection, ThesisKF
-from saa_perception.tracking.hypothesiser import MahalanobisGNN
-from saa_perception.tracking.management import DuplicateMerger, MofNInitiator, TrackDeleter
-from saa_perception.tracking.prediction import ModelBankPredictor
-from saa_perception.tracking.tracker import Tracker
+from saa_perception.tracking.models import DEFAULT_P0_SIGMAS
+
+if TYPE_CHECKING:
+    from saa_perception.tracking.tracker import Tracker
 
 __all__ = ["TRACKER_KINDS", "VLP16_CONFIRM_M_OF_N", "TrackerConfig", "build_tracker"]
 
@@ -105,6 +102,16 @@ class TrackerConfig(StrictConfig):
 
 def build_tracker(config: TrackerConfig | None = None) -> Tracker:
     """Assemble the tracker of ``config.kind``."""
+    # Imported here: GTSAM and SciPy's optimize/stats take about a second to import, and reading a configuration
+    # (every command does, through eval.config) does not need them.
+    from saa_perception.tracking.estimators import PredictiveEstimator
+    from saa_perception.tracking.factor_graph import ConstantJerkChain, check_detection_covariance
+    from saa_perception.tracking.filters import ConstantVelocityKF, HoldLastDetection, ThesisKF
+    from saa_perception.tracking.hypothesiser import MahalanobisGNN
+    from saa_perception.tracking.management import DuplicateMerger, MofNInitiator, TrackDeleter
+    from saa_perception.tracking.prediction import ModelBankPredictor
+    from saa_perception.tracking.tracker import Tracker
+
     cfg = require_config("build_tracker: config", config, TrackerConfig)
     if cfg.kind == "factor_graph":
 

@@ -29,12 +29,11 @@ import gtsam
 import numpy as np
 
 from saa_perception.tracking.base import TrackingError
-from saa_perception.tracking.models import StackedModel, cj_F, cj_Q, scale_matrix
+from saa_perception.tracking.models import DEFAULT_P0_SIGMAS, StackedModel, cj_F, cj_Q, scale_matrix
 from saa_perception.types import Detection
 
 __all__ = ["DEFAULT_P0_SIGMAS", "ConstantJerkChain", "check_detection_covariance"]
 
-DEFAULT_P0_SIGMAS = (2.0, 0.5, 1.0)  # prior sigmas of a new chain's [v m/s, a m/s^2, j m/s^3] (TrackerConfig.p0_sigmas)
 
 _NS = 1e-9
 _I3 = np.eye(3)

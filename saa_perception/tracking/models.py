@@ -22,7 +22,11 @@ import math
 
 import numpy as np
 
-__all__ = ["cj_F", "cj_Q", "cv_F", "cv_Q", "scale_matrix", "thesis_F", "thesis_Q"]
+__all__ = ["DEFAULT_P0_SIGMAS", "cj_F", "cj_Q", "cv_F", "cv_Q", "scale_matrix", "thesis_F", "thesis_Q"]
+
+# Prior sigmas of a new constant-jerk chain's [v m/s, a m/s^2, j m/s^3] (TrackerConfig.p0_sigmas). Defined here, not in
+# .factor_graph, so that the configuration does not import GTSAM.
+DEFAULT_P0_SIGMAS = (2.0, 0.5, 1.0)
 
 
 def cj_F(dt_s: float, order: int = 4) -> np.ndarray:
