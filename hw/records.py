@@ -211,7 +211,13 @@ class GnssFix:
     def __post_init__(self) -> None:
         object.__setattr__(self, "t_ns", _check_t_ns(self.t_ns))
         for name in ("lat_deg", "lon_deg", "alt_m"):
-            v = float(getattr(self, name))
+            raw = getattr(self, name)
+            try:
+                if isinstance(raw, str | bytes):  # float("48.1") would parse it: records take numbers
+                    raise TypeError(f"a {type(raw).__name__}")
+                v = float(raw)
+            except (TypeError, ValueError) as err:
+                raise RecordError(f"GnssFix.{name}: expected a number, got {raw!r} ({err})") from err
             if not np.isfinite(v):
                 raise RecordError(f"GnssFix.{name}: non-finite value {v}")
             object.__setattr__(self, name, v)

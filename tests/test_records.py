@@ -35,3 +35,16 @@ def test_lidar_scan_refuses_rings_the_uint16_cast_would_wrap_or_truncate():
                                           r"fraction \(e.g. 1.5\)"):
         _scan([0, 1], [1.5, 2.0])
     assert _scan([0, 1], [0, 15]).ring.tolist() == [0, 15]
+
+
+def test_gnss_fix_names_a_field_that_is_not_a_number():
+    from hw.records import GnssFix
+
+    # before: Python's bare "could not convert string to float: 'x'" (which field?), and "48.1" was parsed
+    with pytest.raises(RecordError, match="GnssFix.lon_deg: expected a number, got 'x'"):
+        GnssFix(1, 48.1, "x", 100.0)
+    with pytest.raises(RecordError, match="GnssFix.lat_deg: expected a number, got '48.1'"):
+        GnssFix(1, "48.1", 8.4, 100.0)
+    with pytest.raises(RecordError, match="GnssFix.alt_m: expected a number, got None"):
+        GnssFix(1, 48.1, 8.4, None)
+    assert GnssFix(1, np.float32(48.5), 8, 100).lat_deg == 48.5
