@@ -254,7 +254,11 @@ def open_recording(
 
     topics: explicit topic (or stream) names to read, overriding the by-message-type search.
     kinds: keep only these record kinds (lidar, imu, gnss, camera, truth).
-    options: reader-specific options (e.g. ``lidar_model`` for pcaps, ``imu_frame`` for KITTI).
+    options: reader-specific keyword options, passed to the reader's constructor (an unknown one is a TypeError):
+    :class:`hw.rosbag.RosbagRecording` (``scan_period_s``, ``point_time_unit``, ``lidar_model``, ...),
+    :class:`hw.kitti.KittiRecording` (``truth_t0_s``, ``gnss_origin_lla``, ``time_offset_s``, ``scan_period_s``,
+    ``sequence``), :class:`hw.velodyne.PcapRecording` (``lidar_model``, ``port``, ``min_range_m``, ...),
+    :class:`hw.vectornav.VectorNavRecording` (``imu_source``, ``ascii_rate_hz``).
     """
     p = Path(path)
     for what, names in (("topics", topics), ("kinds", kinds)):

@@ -43,7 +43,8 @@ class NavStateEstimate:
     """One navigation state.
 
     t_ns: time of the state (for per-scan states: the scan END, KISS-ICP's convention).
-    T_world_body: 4x4. v_world_mps: (3,). covariance: 9x9 (see module docstring) or ``None`` (LIDAR-only mode).
+    T_world_body: 4x4. v_world_mps: (3,). covariance: 9x9 (see module docstring), or ``None`` in LIDAR-only mode and
+    for ``initializing`` and ``diverged`` states (pose from LIDAR odometry or the IMU prediction alone).
     kind: "scan" (smoothed at a scan), "imu" (IMU-rate propagation) or "keyframe" (IMU-only smoother state).
     """
 
