@@ -343,7 +343,15 @@ class GuidedKissICP:
         confident: the guess is good to a few cm (IMU prediction, tight threshold): sparser source, looser
             convergence (see :class:`KissSettings`).
         Returns the LIDAR pose at scan end. An empty map returns the guess (the caller then seeds the map).
+        A non-finite guess or motion raises :class:`NavError`.
         """
+        if not (np.all(np.isfinite(T_world_lidar_guess)) and np.all(np.isfinite(scan_motion_lidar))):
+            # Sophus (inside KISS-ICP) aborts the whole interpreter on a NaN rotation ("SO3: R is not orthogonal"):
+            # an IMU prediction that overflowed (finite samples of 1e300 m/s^2) got there.
+            raise NavError(
+                "GuidedKissICP.register: the pose guess or the scan motion is not finite (an IMU prediction that "
+                "overflowed: check the IMU samples' magnitudes)"
+            )
         # Records hold read-only arrays; KISS-ICP's pybind conversion needs writeable ones.
         pts = np.array(points_lidar, dtype=np.float64, order="C", copy=True)
         ts = np.array(timestamps, dtype=np.float64, copy=True)

@@ -297,6 +297,41 @@ def test_guided_icp_survives_equal_timestamps_and_nan_points():
         icp.register(moved, np.array([0.0, 0.1, 0.2]), np.eye(4), np.eye(4))
 
 
+_NAN_MOTION_SCRIPT = """
+import sys
+import numpy as np
+sys.path.insert(0, {tests!r})
+from test_nav import _box_scan
+from saa_nav import NavError
+from saa_nav.config import KissSettings
+from saa_nav.lidar_odometry import GuidedKissICP, relative_timestamps
+scan = _box_scan(0)
+icp = GuidedKissICP(KissSettings(voxel_size_m=0.5))
+ts = relative_timestamps(scan.t_offset_ns, True)
+icp.integrate(icp.register(scan.points_xyz, ts, np.eye(4), np.eye(4)), np.eye(4))
+for guess, motion in ((np.eye(4), np.full((4, 4), np.nan)), (np.full((4, 4), np.inf), np.eye(4))):
+    try:
+        icp.register(scan.points_xyz, ts, guess, motion)
+    except NavError as err:
+        print(err)
+"""
+
+
+def test_a_non_finite_guess_or_scan_motion_is_a_nav_error_not_an_abort():
+    # An IMU prediction that overflowed (finite samples of 1e300 m/s^2 or 1e150 rad/s) reached Sophus inside KISS-ICP,
+    # which aborted the interpreter ("SO3: R is not orthogonal", exit 134): run in a child so that cannot take pytest.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = _NAN_MOTION_SCRIPT.format(tests=str(Path(__file__).parent))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.splitlines()
+    assert len(lines) == 2 and all(
+        line.startswith("GuidedKissICP.register: the pose guess or the scan motion is not finite") for line in lines)
+
+
 def test_confident_guess_registers_a_sparser_source_to_the_same_pose():
     """A confident IMU guess uses the sparser source and looser convergence (speed); the pose must not move."""
     scan = _box_scan(0)
