@@ -43,7 +43,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from hw.config_base import StrictConfig
-from hw.errors import SaaError
+from hw.errors import RecordError, SaaError
 
 __all__ = [
     "Action",
@@ -132,6 +132,29 @@ class SupervisorInputs:
     yaw_rate_radps: float = 0.0
     nav_reason: str = ""
     landed_state: str | None = None  # "on_ground", "in_air", "takeoff", "landing" (EXTENDED_SYS_STATE); None: unknown
+
+    def __post_init__(self) -> None:
+        # The last gate before MAVLink: a NaN or mis-shaped setpoint was sent as it was, a float t_ns truncated, and
+        # nav_healthy="no" (truthy) counted as healthy.
+        for name in ("t_ns", "lidar_last_ns", "imu_last_ns", "heartbeat_last_ns"):
+            v = getattr(self, name)
+            if (v is not None or name == "t_ns") and (isinstance(v, bool) or not isinstance(v, int | np.integer)):
+                raise RecordError(f"SupervisorInputs.{name} must be integer ns{'' if name == 't_ns' else ' or None'}, "
+                                  f"got {type(v).__name__}")
+        if not isinstance(self.nav_healthy, bool | np.bool_):
+            raise RecordError(f"SupervisorInputs.nav_healthy: expected a bool, got {type(self.nav_healthy).__name__}")
+        if self.armed is not None and not isinstance(self.armed, bool | np.bool_):
+            raise RecordError(f"SupervisorInputs.armed: expected a bool or None, got {type(self.armed).__name__}")
+        if self.setpoint_enu_mps is not None:
+            sp = np.asarray(self.setpoint_enu_mps, dtype=np.float64)
+            if sp.shape != (3,) or not np.all(np.isfinite(sp)):
+                raise RecordError(f"SupervisorInputs.setpoint_enu_mps: expected 3 finite m/s or None, got {sp.tolist()}")
+        try:
+            yaw_ok = np.isfinite(float(self.yaw_rate_radps))
+        except (TypeError, ValueError):
+            yaw_ok = False
+        if not yaw_ok:
+            raise RecordError(f"SupervisorInputs.yaw_rate_radps: expected a finite rad/s, got {self.yaw_rate_radps!r}")
 
 
 @dataclass(frozen=True, slots=True)

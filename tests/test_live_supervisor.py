@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+from hw.errors import RecordError
 from saa_guidance.supervisor import (
     Action,
     Supervisor,
@@ -326,3 +329,23 @@ def test_px4_with_allow_arm_may_fly_from_the_ground_and_an_unknown_landed_state_
         sup = Supervisor()
         w.run(sup, 2.0)
         assert sup.state == SupervisorState.ACTIVE, landed
+
+
+def test_supervisor_inputs_refuse_a_setpoint_it_must_not_send_and_stamps_or_flags_of_the_wrong_type():
+    w = World()
+    ok = w.inputs()
+    # before: a NaN or two-component setpoint reached the COMMAND action as it was
+    for bad in (np.array([np.nan, 0.0, 0.0]), np.array([1.0, 0.0])):
+        with pytest.raises(RecordError, match=r"SupervisorInputs.setpoint_enu_mps: expected 3 finite m/s or None"):
+            replace(ok, setpoint_enu_mps=bad)
+    with pytest.raises(RecordError, match="SupervisorInputs.yaw_rate_radps: expected a finite rad/s, got nan"):
+        replace(ok, yaw_rate_radps=float("nan"))
+    with pytest.raises(RecordError, match="SupervisorInputs.t_ns must be integer ns, got float"):
+        replace(ok, t_ns=1.5e9)  # before: int() truncated it
+    with pytest.raises(RecordError, match="SupervisorInputs.heartbeat_last_ns must be integer ns or None, got float"):
+        replace(ok, heartbeat_last_ns=1.0e9)
+    with pytest.raises(RecordError, match="SupervisorInputs.nav_healthy: expected a bool, got str"):
+        replace(ok, nav_healthy="no")  # before: truthy, so navigation counted as healthy
+    with pytest.raises(RecordError, match="SupervisorInputs.armed: expected a bool or None, got int"):
+        replace(ok, armed=1)
+    assert replace(ok, setpoint_enu_mps=None, armed=None, heartbeat_last_ns=None).setpoint_enu_mps is None
