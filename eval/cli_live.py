@@ -73,6 +73,10 @@ def _print_report(con, rep) -> None:
                   f"skipped: {k['size']} wrong size, {k['no_pose']} before navigation, {k['backlog']} backlog), "
                   f"{c.get('confirmed', 0)} of {c.get('judged', 0)} detections confirmed, "
                   f"{c.get('not_judged', 0)} not judged (taken by a confirmed track)")
+    if rep.odometry_delay_ns:
+        d = np.asarray(rep.odometry_delay_ns) * 1e-6
+        con.print(f"external navigation: {d.size} ODOMETRY sent, state-to-send delay p50 {np.percentile(d, 50):.0f} "
+                  f"ms, p95 {np.percentile(d, 95):.0f} ms (the autopilot's VISO_DELAY_MS / EKF2_EV_DELAY)")
     if rep.run_dir is not None:
         con.print(f"recorded: {rep.run_dir}")
 

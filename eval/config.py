@@ -82,6 +82,23 @@ class PipelineConfig(_Strict):
     )
 
 
+class ExternalNavConfig(_Strict):
+    """The localizer's estimate sent to the autopilot as MAVLink ODOMETRY (``live.external_nav``), so that its EKF
+    holds position without GPS. The autopilot must be set to use it (README, "GPS-denied flight")."""
+
+    enabled: bool = Field(False, description="send ODOMETRY from each healthy localizer state, at most rate_hz")
+    rate_hz: float = Field(
+        8.0, ge=4.0, le=50.0,
+        description="ArduPilot wants 4 Hz or more; a 245-byte ODOMETRY at 8 Hz with 20 Hz setpoints uses about 57 % "
+        "of a 57600-baud serial link (checked against the link's baud rate)",
+    )
+
+
+# bytes on the wire (MAVLink 2, unsigned; signing adds 13): ODOMETRY, SET_POSITION_TARGET_LOCAL_NED, HEARTBEAT
+_WIRE_BYTES = {"odometry": 245, "setpoint": 65, "heartbeat": 21}
+_SIGNATURE_BYTES = 13
+
+
 class LiveConfig(_Strict):
     """The ``live`` section: the companion-computer mode's I/O and timing (``saa live``). The pipeline it runs is
     configured by the root's ``nav`` / ``perception`` / ``tracker`` / ``guidance`` sections."""
@@ -94,6 +111,7 @@ class LiveConfig(_Strict):
     record: RecordConfig = RecordConfig()
     pipeline: PipelineConfig = PipelineConfig()
     alignment: HeadingAlignmentConfig = HeadingAlignmentConfig()
+    external_nav: ExternalNavConfig = ExternalNavConfig()
     setpoint_rate_hz: float = Field(20.0, ge=10.0, le=50.0, description="PX4/ArduPilot want >= 10 Hz")
     connect_timeout_s: float = Field(10.0, gt=0.0)
     imu_hold_max_s: float = Field(0.03, ge=0.0, description="longest an IMU sample waits for the LIDAR watermark")
@@ -104,6 +122,18 @@ class LiveConfig(_Strict):
             raise ValueError("live mode needs both lidar and vn200 (the localizer fuses them; failsafes watch both)")
         if self.supervisor.allow_arm != self.mavlink.allow_arm:
             raise ValueError("supervisor.allow_arm and mavlink.allow_arm must agree (saa live --allow-arm sets both)")
+        url = self.mavlink.url
+        if self.external_nav.enabled and (url.startswith("/dev/") or url.startswith("COM")):
+            # a serial link has a budget: what the companion sends must leave room (80 % of 8N1's baud / 10)
+            sig = _SIGNATURE_BYTES if self.mavlink.signing_key_file is not None else 0
+            need = (self.external_nav.rate_hz * (_WIRE_BYTES["odometry"] + sig)
+                    + self.setpoint_rate_hz * (_WIRE_BYTES["setpoint"] + sig) + _WIRE_BYTES["heartbeat"] + sig)
+            budget = 0.8 * self.mavlink.baud / 10.0
+            if need > budget:
+                raise ValueError(
+                    f"external_nav.rate_hz {self.external_nav.rate_hz:g} with setpoint_rate_hz "
+                    f"{self.setpoint_rate_hz:g} sends {need:.0f} bytes/s, over 80 % of the {self.mavlink.baud}-baud "
+                    f"serial link ({budget:.0f} bytes/s): lower a rate or raise the baud rate")
         # (with nav_mode lidar_only the IMU is still watched: a silent IMU is a failed sensor all the same)
         return self
 

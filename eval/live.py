@@ -279,6 +279,8 @@ class LiveReport:
     # per scan whose result made a setpoint: the last packet's arrival -> that setpoint sent, and the part of it
     # after the worker's result was ready (the main loop's share), ns
     scan_to_setpoint_ns: list[int] = field(default_factory=list)
+    # live.external_nav: per ODOMETRY sent, its localizer state's time to sending, ns
+    odometry_delay_ns: list[int] = field(default_factory=list)
     result_to_setpoint_ns: list[int] = field(default_factory=list)
     latency_source: str = ""
     # the main loop's busy time per iteration (polling, recording, commanding; everything but the wait), ns: on the
@@ -440,6 +442,11 @@ class _ImuGate:
         return out
 
 
+# the position and velocity variances on the diagonal of a NavStateEstimate's 9x9 covariance (saa_nav.states)
+_NAV_COV_POS = slice(3, 6)
+_NAV_COV_VEL = slice(6, 9)
+
+
 def _yaw_of(T: np.ndarray) -> float:
     return math.atan2(T[1, 0], T[0, 0])
 
@@ -481,6 +488,8 @@ class LiveApp:
         self.nav_origin = None  # position where the companion took control (the mission is relative to it)
         self.alignment = HeadingAlignment(cfg.live.alignment)  # world frame -> the autopilot's local frame
         self._recording_dir: Path | None = None  # the run folder opened by _open_recording
+        self._odom_last_ns: int | None = None  # the last state sent as ODOMETRY (live.external_nav)
+        self._odom_resets = 0  # ODOMETRY reset_counter: one more for each fresh localizer
         self._made_run_dir = False
         self.tracks = None
         self.tracks_t_ns: int | None = None
@@ -602,6 +611,11 @@ class LiveApp:
         finally:
             self.perc_worker = perc
         self.nav_latest = self.nav_origin = None
+        # a fresh localizer is a fresh world frame: the heading to the autopilot's frame is measured again, and
+        # the autopilot is told the external estimate jumped
+        self.alignment = HeadingAlignment(self.cfg.live.alignment)
+        self._odom_resets += 1
+        self._odom_last_ns = None
         self._nav_in_flight = 0
         self._imu_to_nav = False
         self._imu_fed_ns = None
@@ -781,6 +795,26 @@ class LiveApp:
             mission = CubicSplineTrajectory([0.0, 1e6], [origin, origin], [np.zeros(3), np.zeros(3)])
         self.guidance = Guidance(mission, g)
 
+    def _external_nav(self, s) -> None:
+        """Send a localizer state to the autopilot as ODOMETRY (``live.external_nav``): healthy states only (an
+        unhealthy localizer sends nothing, and the autopilot's EKF times its external source out), at most
+        ``rate_hz``, newest first. The delay from the state's time to sending is kept for the report (the autopilot's
+        VISO_DELAY_MS / EKF2_EV_DELAY)."""
+        from saa_nav.states import Health
+
+        c = self.cfg.live.external_nav
+        if not c.enabled or self.link is None or s.health not in (Health.OK, Health.DEGRADED):
+            return
+        if self._odom_last_ns is not None and s.t_ns - self._odom_last_ns < 1e9 / c.rate_hz - 2_000_000:
+            return
+        cov = None if s.covariance is None else np.asarray(s.covariance)
+        var_p = None if cov is None else np.clip(np.diag(cov)[_NAV_COV_POS], 0.0, None)
+        var_v = None if cov is None else np.clip(np.diag(cov)[_NAV_COV_VEL], 0.0, None)
+        self.link.send_odometry(s.t_ns, s.T_world_body, s.v_world_mps, var_p, var_v, self._odom_resets,
+                                100 if s.health == Health.OK else 50)
+        self._odom_last_ns = s.t_ns
+        self.report.odometry_delay_ns.append(self.clock_ns() - s.t_ns)
+
     def _watch_link(self, now: int) -> None:
         """An event when a tcp autopilot link is closed by the other end, and when it is back
         (:attr:`hw.mavlink.MavlinkLink.lost`); the heartbeat timeout meanwhile stops commanding, as on any link."""
@@ -924,6 +958,7 @@ class LiveApp:
                         if self.nav_latest is None or s.t_ns >= self.nav_latest.t_ns:
                             self.nav_latest = s
                         self.alignment.add_nav(s.t_ns, _yaw_of(np.asarray(s.T_world_body)))
+                        self._external_nav(s)
                         if s.kind == "scan":
                             self.report.n_nav_states += 1
                             self._rec_json("nav", s.t_ns, {
@@ -966,8 +1001,9 @@ class LiveApp:
             return False, f"navigation estimate {age:.2f} s old"
         if s.health not in (Health.OK, Health.DEGRADED):
             return False, f"navigation {s.health.value}"
-        if self.alignment.offset(now)[0] is None:  # the direction of a setpoint is not known
-            return False, f"heading to the autopilot's frame: {self.alignment.offset(now)[1]}"
+        offset, why = self.alignment.offset(now)
+        if offset is None:  # the direction of a setpoint is not known
+            return False, f"heading to the autopilot's frame: {why}"
         return True, ""
 
     def _control(self, now: int) -> None:

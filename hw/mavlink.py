@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 from pydantic import Field, field_validator
 
 from hw.config_base import StrictConfig
@@ -58,6 +59,7 @@ __all__ = [
     "autopilot_kind",
     "decode_mode",
     "load_signing_key",
+    "odometry_frd",
     "message_to_json",
     "mode_command_params",
     "read_tlog",
@@ -68,6 +70,9 @@ COMPANION_COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 TYPE_MASK_VELOCITY_YAW_RATE = 1479  # ignore position, acceleration and yaw: velocity + yaw rate
 TYPE_MASK_VELOCITY = 3527  # velocity only
 MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_LOCAL_FRD = 20
+MAV_FRAME_BODY_FRD = 12
+MAV_ESTIMATOR_TYPE_LIDAR = 7
 MAV_TYPE_GCS = 6
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -131,6 +136,41 @@ def _mavutil():
 
 
 # ------------------------------------------------------------------------------------------------ pure helpers
+# world (x forward at the localizer's start, y left, z up) and body FLU <-> local / body FRD: flip y and z
+_FLU_TO_FRD = np.diag([1.0, -1.0, -1.0])
+# upper-triangle row-major index of the diagonal of a 6x6 covariance (MAVLink ODOMETRY's pose/velocity_covariance)
+_COV6_DIAG = (0, 6, 11, 15, 18, 20)
+
+
+def odometry_frd(T_world_body, v_world_mps) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The localizer's pose and velocity as MAVLink ODOMETRY carries them for ArduPilot and PX4: position in a
+    local FRD frame (the world frame with y and z flipped: x forward at the localizer's start, y right, z down),
+    attitude as the quaternion (w, x, y, z) of body FRD in that frame, velocity in body FRD (child frame). Returns
+    (xyz m, q_wxyz, v_body_frd m/s)."""
+    T = np.asarray(T_world_body, dtype=np.float64)
+    D = _FLU_TO_FRD
+    R = D @ T[:3, :3] @ D
+    p = D @ T[:3, 3]
+    v_body = D @ (T[:3, :3].T @ np.asarray(v_world_mps, dtype=np.float64))
+    # rotation matrix -> quaternion (Shepperd), w >= 0
+    tr = np.trace(R)
+    if tr > 0.0:
+        w = math.sqrt(1.0 + tr) / 2.0
+        q = np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)])
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        r = math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
+        q = np.empty(4)
+        q[0] = (R[k, j] - R[j, k]) / (2 * r)
+        q[1 + i] = r / 2.0
+        q[1 + j] = (R[j, i] + R[i, j]) / (2 * r)
+        q[1 + k] = (R[k, i] + R[i, k]) / (2 * r)
+        if q[0] < 0:
+            q = -q
+    return p, q / np.linalg.norm(q), v_body
+
+
 def velocity_enu_to_ned(velocity_enu_mps, yaw_rate_enu_radps: float) -> tuple[float, float, float, float]:
     """World ENU velocity (east, north, up; m/s) and yaw rate about up (rad/s, counter-clockwise) to NED.
 
@@ -634,6 +674,7 @@ class MavlinkLink:
         self.acks: dict[int, CommandAck] = {}
         self.mode_changes: list[tuple[int, str | None, str]] = []
         self.n_setpoints = 0
+        self.n_odometry = 0
         self.rejected_signatures = 0
         # a tcp link the autopilot side closed: why, while it is down (reconnected quietly, once a second)
         self.lost: str | None = None
@@ -860,6 +901,34 @@ class MavlinkLink:
         self.n_setpoints += 1
         venu = tuple(float(v) for v in velocity_enu_mps)
         return SetpointSent(t_ns, tb, vn, ve, vd, yr, venu, float(yaw_rate_enu_radps))
+
+    def send_odometry(self, t_ns: int, T_world_body, v_world_mps, position_var_m2=None, velocity_var_m2ps2=None,
+                      reset_counter: int = 0, quality: int = 100) -> None:
+        """Send the localizer's estimate to the autopilot as MAVLink ODOMETRY (frames: :func:`odometry_frd`), for
+        its EKF's external navigation source (ArduPilot EK3_SRC1_POSXY = 6, PX4 EKF2_EV_CTRL). ``t_ns`` (this
+        host's clock) goes as time_usec, which both autopilots map to their own clock. position_var_m2 /
+        velocity_var_m2ps2: (3,) variances in the world frame (a flip of axes keeps them); None: unknown (NaN).
+        Angular rates are NaN (not estimated here; both autopilots use their own gyros)."""
+        p, q, v = odometry_frd(T_world_body, v_world_mps)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
+            raise MavlinkError(f"odometry is not finite: position {p.tolist()}, velocity {v.tolist()}")
+
+        def cov(var) -> list[float]:
+            c = [0.0] * 21
+            if var is None:
+                c[0] = float("nan")
+                return c
+            for idx, x in zip(_COV6_DIAG[:3], var, strict=True):
+                c[idx] = float(x)
+            return c  # attitude / angular-rate variances 0: both autopilots then use their own noise parameters
+
+        nan = float("nan")
+        self.conn.mav.odometry_send(
+            int(t_ns) // 1000, MAV_FRAME_LOCAL_FRD, MAV_FRAME_BODY_FRD, *(float(x) for x in p), [float(x) for x in q],
+            *(float(x) for x in v), nan, nan, nan, cov(position_var_m2), cov(velocity_var_m2ps2),
+            int(reset_counter) & 0xFF, MAV_ESTIMATOR_TYPE_LIDAR, int(quality),
+        )
+        self.n_odometry += 1
 
     def request_mode(self, mode: str) -> None:
         """Ask the autopilot for ``mode`` (PX4 or ArduCopter name) with MAV_CMD_DO_SET_MODE."""

@@ -141,6 +141,8 @@ class AutopilotSim:
         self.vehicle_type = vehicle_type
         self.max_runtime_s = max_runtime_s
         self.landed_state = mavlink.MAV_LANDED_STATE_IN_AIR  # what EXTENDED_SYS_STATE reports (set_landed)
+        self.odometry: list[tuple[float, dict]] = []  # ODOMETRY received (external navigation)
+        self.odometry_refused = 0
         self.intervals_s: dict[int, float] = {}
         if kind == "px4":  # PX4's onboard link streams by default
             for mid, hz in ((mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0), (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0)):
@@ -249,6 +251,14 @@ class AutopilotSim:
                 self.setpoints.append(ReceivedSetpoint(now, self.model.mode, (msg.vy, msg.vx, -msg.vz), yr,
                                                        (msg.get_srcSystem(), msg.get_srcComponent())))
                 self.model.receive(sp, self.model.t_s)
+        elif t == "ODOMETRY":
+            # external navigation: ArduPilot takes only pose in LOCAL_FRD with velocity in BODY_FRD
+            if msg.frame_id != mavlink.MAV_FRAME_LOCAL_FRD or msg.child_frame_id != mavlink.MAV_FRAME_BODY_FRD:
+                self.odometry_refused += 1
+                return
+            self.odometry.append((now, {k: getattr(msg, k) for k in (
+                "time_usec", "x", "y", "z", "q", "vx", "vy", "vz", "rollspeed", "pose_covariance",
+                "velocity_covariance", "reset_counter", "estimator_type", "quality")}))
         elif t == "COMMAND_LONG":
             if not self._for_me(msg):
                 return
@@ -346,6 +356,7 @@ def _sim_proc(kind: str, port: int, kwargs: dict, conn) -> None:
                         "setpoints": [(s.t_s, s.mode) for s in sim.setpoints],
                         "commands": [(t, c, r) for t, c, _p, r in sim.commands],
                         "rejected_unsigned": sim.rejected_unsigned, "events": list(sim.model.events),
+                        "odometry": list(sim.odometry), "odometry_refused": sim.odometry_refused,
                     }))
             elif cmd == "stop":
                 break

@@ -35,7 +35,7 @@ LOADED_MACHINE = dict(imu_timeout_s=0.6, lidar_timeout_s=0.75, startup_grace_s=6
 
 
 def _config(mport: int, lport: int, pport: int, vn_device: str, camera=None, pipeline=None, guidance=None,
-            **sup) -> SaaConfig:
+            external_nav=None, **sup) -> SaaConfig:
     return SaaConfig(
         live=LiveConfig(
             mavlink=MavlinkConfig(url=f"udpin:127.0.0.1:{mport}"),
@@ -44,6 +44,7 @@ def _config(mport: int, lport: int, pport: int, vn_device: str, camera=None, pip
             supervisor=SupervisorConfig(**{**LOADED_MACHINE, **sup}),
             pipeline={"nav_max_age_s": 2.0, **(pipeline or {})},
             camera=camera,
+            external_nav=external_nav or {},
         ),
         guidance={"nav_timeout_s": 2.0, **(guidance or {})},
     )
@@ -52,11 +53,12 @@ def _config(mport: int, lport: int, pport: int, vn_device: str, camera=None, pip
 class Rig:
     """Streamer + app + simulator, and one session at a time."""
 
-    def __init__(self, kind: str, camera=None, pipeline=None, sim_yaw_rad: float = 0.0, guidance=None, **sup) -> None:
+    def __init__(self, kind: str, camera=None, pipeline=None, sim_yaw_rad: float = 0.0, guidance=None,
+                 external_nav=None, **sup) -> None:
         self.mport, lport, pport = free_udp_port(), free_udp_port(), free_udp_port()
         self.stream = StreamerProcess({"static_hover_s": 300.0}, lidar_port=lport, position_port=pport).start()
         self.app = LiveApp(_config(self.mport, lport, pport, self.stream.vn_device, camera, pipeline, guidance,
-                                   **sup)).open()
+                                   external_nav, **sup)).open()
         self.sim = SimProcess(kind, self.mport, yaw_rad=sim_yaw_rad).start()
 
     def close(self) -> None:
@@ -320,6 +322,27 @@ def test_setpoints_and_the_mission_are_turned_into_the_autopilots_frame():
         v_ap = r.sim.query()["velocity_enu_mps"]  # what the autopilot flies: east
         assert np.hypot(v_ap[0], v_ap[1]) > 0.5 and math.degrees(math.atan2(v_ap[1], v_ap[0])) == pytest.approx(
             0.0, abs=5.0)
+    finally:
+        r.close()
+
+
+def test_the_localizer_feeds_the_autopilot_as_external_navigation():
+    """live.external_nav: the localizer's healthy states reach the autopilot as ODOMETRY (LOCAL_FRD pose, BODY_FRD
+    velocity) at the configured rate, so that its EKF can hold position without GPS."""
+    r = Rig("arducopter", external_nav={"enabled": True, "rate_hz": 10.0})
+    try:
+        rep, m = r.session(active_s=2.5, after_s=0.0)
+        q = r.sim.query()
+        odo = q["odometry"]
+        assert len(odo) >= 20 and q["odometry_refused"] == 0
+        t = np.array([o[0] for o in odo])
+        assert 7.0 <= (len(t) - 1) / (t[-1] - t[0]) <= 11.0  # 10 Hz, on a loaded machine
+        last = odo[-1][1]
+        p = r.app.nav_latest.position_m  # the hover barely moves: the last one sent is within centimetres
+        assert (last["x"], last["y"], last["z"]) == pytest.approx((p[0], -p[1], -p[2]), abs=0.1)
+        assert last["estimator_type"] == 7 and last["quality"] in (50, 100) and last["reset_counter"] == 0
+        d = np.asarray(rep.odometry_delay_ns) * 1e-9
+        assert d.size == r.app.link.n_odometry and 0.0 <= np.median(d) < 1.0
     finally:
         r.close()
 

@@ -304,3 +304,46 @@ def test_a_start_that_fails_leaves_no_run_folder_and_never_touches_an_old_one(tm
     with pytest.raises(LiveError, match="a recording already exists there"):
         app(old).open()
     assert (old / "config.yaml").read_text() == "the old flight's config\n" and (old / "bag").is_dir()
+
+
+def test_external_nav_on_a_serial_link_must_fit_its_baud_rate():
+    ok = LiveConfig(mavlink={"url": "/dev/ttyAMA0", "baud": 57600}, external_nav={"enabled": True})
+    assert ok.external_nav.rate_hz == 8.0
+    with pytest.raises(ValueError, match=r"external_nav.rate_hz 20 with setpoint_rate_hz 20 sends 6221 bytes/s, over "
+                                         r"80 % of the 57600-baud serial link \(4608 bytes/s\)"):
+        LiveConfig(mavlink={"url": "/dev/ttyAMA0", "baud": 57600}, external_nav={"enabled": True, "rate_hz": 20})
+    LiveConfig(mavlink={"url": "/dev/ttyAMA0", "baud": 921600}, external_nav={"enabled": True, "rate_hz": 20})
+    LiveConfig(mavlink={"url": "udpin:0.0.0.0:14550"}, external_nav={"enabled": True, "rate_hz": 50})
+
+
+def test_external_nav_sends_healthy_states_at_its_rate_with_their_quality():
+    import types
+
+    from eval.live import LiveApp, LiveReport
+    from saa_nav.states import Health
+
+    app = LiveApp.__new__(LiveApp)  # only the ODOMETRY feed: the link's message is in tests/test_mavlink.py
+    app.cfg = SaaConfig(live=LiveConfig(external_nav={"enabled": True, "rate_hz": 10}))
+    app.report = LiveReport()
+    app._odom_last_ns, app._odom_resets = None, 3
+    app.clock_ns = lambda: 10_000_000_000
+    sent = []
+    app.link = types.SimpleNamespace(send_odometry=lambda *a: sent.append(a))
+    cov = np.diag(np.arange(1.0, 10.0))
+
+    def state(t_ms, health):
+        return types.SimpleNamespace(t_ns=t_ms * 1_000_000, T_world_body=np.eye(4), v_world_mps=np.zeros(3),
+                                     covariance=cov, health=health)
+
+    for t_ms in range(0, 1000, 20):  # 50 Hz IMU-rate states
+        app._external_nav(state(t_ms, Health.OK if t_ms < 600 else Health.DEGRADED))
+    app._external_nav(state(1000, Health.DIVERGED))  # an unhealthy localizer: nothing
+    app._external_nav(state(1100, Health.INITIALIZING))
+    assert [a[0] // 1_000_000 for a in sent] == list(range(0, 1000, 100))  # 10 Hz
+    assert [a[6] for a in sent] == [100] * 6 + [50] * 4 and {a[5] for a in sent} == {3}
+    np.testing.assert_array_equal(sent[0][3], [4.0, 5.0, 6.0])  # position variances (covariance rows 3-5)
+    np.testing.assert_array_equal(sent[0][4], [7.0, 8.0, 9.0])
+    assert len(app.report.odometry_delay_ns) == 10
+    app.cfg = SaaConfig()  # off by default
+    app._external_nav(state(5000, Health.OK))
+    assert len(sent) == 10

@@ -29,6 +29,7 @@ from hw.mavlink import (
     decode_mode,
     load_signing_key,
     mode_command_params,
+    odometry_frd,
     read_tlog,
     velocity_enu_to_ned,
 )
@@ -398,6 +399,48 @@ def test_a_tcp_link_closed_by_the_autopilot_goes_quiet_and_reconnects(capfd):
         finally:
             sim.stop()
     assert capfd.readouterr().out == ""
+
+
+def test_odometry_frames_are_local_frd_with_body_frd_velocity():
+    """ArduPilot (and PX4) take ODOMETRY as pose in LOCAL_FRD and velocity in BODY_FRD; the world frame is FLU-like
+    (x forward at the localizer's start, y left, z up)."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_euler("ZYX", [30.0, -10.0, 0.0], degrees=True).as_matrix()  # yawed 30 deg left, nose up 10
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [1.0, 2.0, 3.0]
+    p, q, v = odometry_frd(T, [1.0, 0.0, 0.0])
+    np.testing.assert_allclose(p, [1.0, -2.0, -3.0])  # 2 m left is -2 m right, 3 m up is -3 m down
+    yaw, pitch, roll = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_euler("ZYX", degrees=True)
+    assert (yaw, pitch, roll) == pytest.approx((-30.0, 10.0, 0.0), abs=1e-9)  # FRD: clockwise yaw, nose-up pitch
+    assert q[0] > 0 and np.linalg.norm(q) == pytest.approx(1.0)
+    # a world-x velocity seen from a body turned 30 deg left: ahead and to the right, and down for the nose-up
+    np.testing.assert_allclose(v, [math.cos(math.radians(30)) * math.cos(math.radians(10)), 0.5,
+                                   math.cos(math.radians(30)) * math.sin(math.radians(10))], atol=1e-12)
+    for yaw_deg in (179.9, -179.9, 90.0):  # the quaternion branch near a half turn
+        Rz = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
+        T[:3, :3] = Rz
+        _, q, _ = odometry_frd(T, np.zeros(3))
+        assert Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_euler("ZYX", degrees=True)[0] == pytest.approx(
+            -yaw_deg, abs=1e-6)
+
+
+def test_odometry_reaches_the_autopilot_as_external_navigation(port):
+    with MavlinkLink(MavlinkConfig(url=f"udpin:127.0.0.1:{port}")) as link, AutopilotSim("arducopter", port) as sim:
+        link.wait_autopilot(5.0)
+        T = np.eye(4)
+        T[:3, 3] = [4.0, 1.0, 10.0]
+        assert _until(link, lambda: bool(sim.odometry), fn=lambda: link.send_odometry(
+            123_456_789_000, T, [1.0, 0.5, -0.2], [0.01, 0.02, 0.03], None, reset_counter=2, quality=50))
+        _, m = sim.odometry[-1]
+        assert m["time_usec"] == 123_456_789 and (m["x"], m["y"], m["z"]) == pytest.approx((4.0, -1.0, -10.0))
+        assert (m["vx"], m["vy"], m["vz"]) == pytest.approx((1.0, -0.5, 0.2)) and math.isnan(m["rollspeed"])
+        assert m["pose_covariance"][0] == pytest.approx(0.01) and m["pose_covariance"][6] == pytest.approx(0.02)
+        assert math.isnan(m["velocity_covariance"][0])  # unknown
+        assert (m["reset_counter"], m["estimator_type"], m["quality"]) == (2, 7, 50)  # MAV_ESTIMATOR_TYPE_LIDAR
+        assert sim.odometry_refused == 0 and link.n_odometry >= 1
+        with pytest.raises(MavlinkError, match="odometry is not finite"):
+            link.send_odometry(1, T, [float("nan"), 0.0, 0.0])
 
 
 def test_px4_is_detected_and_its_modes_decoded(port):
