@@ -343,6 +343,14 @@ def test_the_localizer_feeds_the_autopilot_as_external_navigation():
         assert last["estimator_type"] == 7 and last["quality"] in (50, 100) and last["reset_counter"] == 0
         d = np.asarray(rep.odometry_delay_ns) * 1e-9
         assert d.size == r.app.link.n_odometry and 0.0 <= np.median(d) < 1.0
+        # a fresh localizer: a new world frame, so the heading is measured again and the estimate's reset counted
+        pairs = r.app.alignment.n_pairs
+        r.app.reset_navigation()
+        assert r.app.alignment.n_pairs == 0 and pairs > 0
+        t_end = time.monotonic() + 20.0
+        while time.monotonic() < t_end and not any(o[1]["reset_counter"] == 1 for o in r.sim.query()["odometry"]):
+            r.app.pump(0.5)
+        assert any(o[1]["reset_counter"] == 1 for o in r.sim.query()["odometry"])
     finally:
         r.close()
 
