@@ -1012,8 +1012,8 @@ class LiveApp:
 
         if (self.guidance is None and self.supervisor.state == SupervisorState.ACTIVE and self.nav_latest is not None
                 and self.alignment.offset(now)[0] is not None):
-            # The mission starts where and when the companion has control: anchored at the first navigation state
-            # it was made from a session started on the ground (before take-off), and its clock ran while engaging.
+            # The mission starts where and when the companion has control. (It was made from the session's first
+            # navigation state: on the ground for a session started before take-off, its clock running meanwhile.)
             self.nav_origin = np.array(self.nav_latest.position_m, dtype=float)
             self._make_mission(self.nav_origin)
             self._event(now, "mission started at the position where the companion took control: "
