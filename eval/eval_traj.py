@@ -442,6 +442,8 @@ def evaluate_estimate(
 
     cfg = config if config is not None else SaaConfig()
     check_output_dir(out_dir, "output folder")
+    if opts.lever_arm_m is None:  # the rig's antenna lever arm, as for the localizers (evaluate_recording)
+        opts = EvalOptions(**{**opts.__dict__, "lever_arm_m": tuple(cfg.rig.gnss_lever_arm_m)})
     run = RunResult(recording=str(path))
     if Path(estimate).is_dir():
         raise EvalError(f"estimate {estimate}: is a directory; expected a TUM file or a pose/odometry topic of {path}")

@@ -127,6 +127,10 @@ def test_an_external_estimate_is_judged_against_the_truth_that_truth_names(tmp_p
         assert m["estimate"]["ate_rmse_m"] < 1e-3
     m = judged("--estimate", tum, "--truth", "gps")
     assert m["truth"]["source"] == "gps" and m["estimate"]["ate_rmse_m"] > 0.1
+    # against GNSS the rig's antenna lever arm (0.2 m up) comes off, as for the localizers (before: never, unless
+    # --lever-arm was given)
+    assert m["estimate"] == judged("--estimate", tum, "--truth", "gps", "--lever-arm", "0,0,0.2")["estimate"]
+    assert m["estimate"] != judged("--estimate", tum, "--truth", "gps", "--lever-arm", "0,0,0")["estimate"]
     # a pose topic as the estimate is never its own truth: auto falls back to GNSS, naming it is refused
     assert judged("--estimate", "/truth/body")["truth"]["source"] == "gps"
     r = saa("eval-traj", sim_bag, "--out", tmp_path / "self", "--estimate", "/truth/body", "--truth", "/truth/body")
