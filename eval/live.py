@@ -999,6 +999,8 @@ class LiveApp:
         age = (now - s.t_ns) * 1e-9
         if age > self.cfg.live.pipeline.nav_max_age_s:
             return False, f"navigation estimate {age:.2f} s old"
+        if -age > self.cfg.live.pipeline.nav_max_age_s:  # a clock fault: it would count as fresh while it is ahead
+            return False, "navigation estimate stamped ahead of the clock"
         if s.health not in (Health.OK, Health.DEGRADED):
             return False, f"navigation {s.health.value}"
         offset, why = self.alignment.offset(now)

@@ -196,11 +196,16 @@ class Guidance:
         self._last_t_ns = t_ns
         self._clock_s += dt
 
-        if nav is None or not nav.valid or (t_ns - nav.t_ns) * 1e-9 > cfg.nav_timeout_s:
-            why = "no navigation estimate" if nav is None else ("navigation invalid" if not nav.valid else "navigation stale")
+        # A stamp further ahead of the clock than a stale one is behind is a clock fault, not fresh data: it would
+        # stay "fresh" for as long as it is ahead.
+        if nav is None or not nav.valid or abs(t_ns - nav.t_ns) * 1e-9 > cfg.nav_timeout_s:
+            why = ("no navigation estimate" if nav is None else "navigation invalid" if not nav.valid else
+                   "navigation stale" if nav.t_ns < t_ns else "navigation stamped ahead of the clock")
             return self._hold(t_ns, why)
-        if cfg.policy != "none" and (tracks is None or tracks_t_ns is None or (t_ns - tracks_t_ns) * 1e-9 > cfg.track_timeout_s):
-            return self._hold(t_ns, "no track data" if tracks is None or tracks_t_ns is None else "track data stale")
+        if cfg.policy != "none" and (tracks is None or tracks_t_ns is None
+                                     or abs(t_ns - tracks_t_ns) * 1e-9 > cfg.track_timeout_s):
+            return self._hold(t_ns, "no track data" if tracks is None or tracks_t_ns is None else
+                              "track data stale" if tracks_t_ns < t_ns else "track data stamped ahead of the clock")
 
         # Position carried forward to now (nav is up to nav_timeout_s old).
         p = nav.position_m + nav.velocity_mps * ((t_ns - nav.t_ns) * 1e-9)

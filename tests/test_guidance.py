@@ -200,6 +200,10 @@ def test_holding_without_a_valid_fresh_navigation_estimate(policy):
     np.testing.assert_array_equal(out.velocity_enu_mps, 0.0)
     out = g.step(S + S // 10, _nav(S + S // 10), [], S + S // 10)
     assert out.reason == Reason.FOLLOWING and out.velocity_enu_mps[0] > 0
+    # a stamp 10 s ahead of the clock (a clock fault) is not fresh: before, it counted as fresh for 10 s
+    out = g.step(2 * S, _nav(12 * S), [], 2 * S)
+    assert (out.reason, out.hold_cause) == (Reason.HOLDING, "navigation stamped ahead of the clock")
+    assert g.step(2 * S + S // 10, _nav(2 * S + S // 20), [], 2 * S + S // 10).reason == Reason.FOLLOWING
 
 
 @pytest.mark.parametrize("policy", ["potential_field", "predictive"])
@@ -211,6 +215,8 @@ def test_avoiding_policies_hold_without_fresh_track_data(policy):
     assert (out.reason, out.hold_cause) == (Reason.HOLDING, "track data stale")
     np.testing.assert_array_equal(out.velocity_enu_mps, 0.0)
     assert g.step(S + 1, _nav(S + 1), [], S + 1).reason == Reason.FOLLOWING  # empty but fresh: nobody around
+    out = g.step(2 * S, _nav(2 * S), [], 12 * S)  # tracker output stamped 10 s ahead: a clock fault
+    assert (out.reason, out.hold_cause) == (Reason.HOLDING, "track data stamped ahead of the clock")
 
 
 def test_unequipped_policy_needs_no_track_data_and_time_must_increase():

@@ -347,3 +347,23 @@ def test_external_nav_sends_healthy_states_at_its_rate_with_their_quality():
     app.cfg = SaaConfig()  # off by default
     app._external_nav(state(5000, Health.OK))
     assert len(sent) == 10
+
+
+def test_a_navigation_estimate_stamped_ahead_of_the_clock_is_not_healthy():
+    # before: only an old estimate counted as unhealthy; one stamped 10 s ahead (a clock fault) passed as fresh
+    import types
+
+    from eval.live import LiveApp
+    from saa_guidance.frames import HeadingAlignment, HeadingAlignmentConfig
+    from saa_nav.states import Health
+
+    app = LiveApp.__new__(LiveApp)
+    app.cfg = SaaConfig()
+    app.alignment = HeadingAlignment(HeadingAlignmentConfig(mode="none"))
+    now = 100_000_000_000
+    app.nav_latest = types.SimpleNamespace(t_ns=now - 100_000_000, health=Health.OK)
+    assert app._nav_health(now) == (True, "")
+    app.nav_latest.t_ns = now + 10_000_000_000
+    assert app._nav_health(now) == (False, "navigation estimate stamped ahead of the clock")
+    app.nav_latest.t_ns = now + 100_000_000  # within nav_max_age_s: a mapping jitter, not a fault
+    assert app._nav_health(now) == (True, "")
