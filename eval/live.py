@@ -490,6 +490,7 @@ class LiveApp:
         self._recording_dir: Path | None = None  # the run folder opened by _open_recording
         self._odom_last_ns: int | None = None  # the last state sent as ODOMETRY (live.external_nav)
         self._odom_resets = 0  # ODOMETRY reset_counter: one more for each fresh localizer
+        self._offset_seen: bool | None = None  # heading alignment: None never measured, then usable or not
         self._made_run_dir = False
         self.tracks = None
         self.tracks_t_ns: int | None = None
@@ -815,6 +816,21 @@ class LiveApp:
         self._odom_last_ns = s.t_ns
         self.report.odometry_delay_ns.append(self.clock_ns() - s.t_ns)
 
+    def _watch_alignment(self, now: int) -> None:
+        """An event when the heading to the autopilot's frame is first measured, and when it is lost and found
+        again: the operator sees it before take-off (an offset far from what the mounting implies is a wrong
+        configuration)."""
+        if not self.alignment.enabled:
+            return
+        offset, _ = self.alignment.offset(now)
+        if (offset is None) == (self._offset_seen is None or not self._offset_seen):
+            return
+        if offset is not None:
+            again = self._offset_seen is not None
+            self._event(now, f"heading to the autopilot's frame {'measured again' if again else 'measured'}: "
+                        f"{math.degrees(offset):+.1f} deg (the autopilot's ENU from the localizer's world frame)")
+        self._offset_seen = offset is not None
+
     def _watch_link(self, now: int) -> None:
         """An event when a tcp autopilot link is closed by the other end, and when it is back
         (:attr:`hw.mavlink.MavlinkLink.lost`); the heartbeat timeout meanwhile stops commanding, as on any link."""
@@ -1036,6 +1052,7 @@ class LiveApp:
         healthy, why = self._nav_health(now)
         link = self.link
         self._watch_link(now)
+        self._watch_alignment(now)
         x = SupervisorInputs(
             t_ns=now, lidar_last_ns=self.lidar_last_ns, imu_last_ns=self.imu_last_ns, nav_healthy=healthy,
             autopilot_kind=link.kind, autopilot_mode=link.mode, armed=link.armed,

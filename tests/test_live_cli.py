@@ -367,3 +367,22 @@ def test_a_navigation_estimate_stamped_ahead_of_the_clock_is_not_healthy():
     assert app._nav_health(now) == (False, "navigation estimate stamped ahead of the clock")
     app.nav_latest.t_ns = now + 100_000_000  # within nav_max_age_s: a mapping jitter, not a fault
     assert app._nav_health(now) == (True, "")
+
+
+def test_the_heading_to_the_autopilots_frame_is_an_event_when_measured_lost_and_found():
+    import math
+    import types
+
+    from eval.live import LiveApp
+
+    app = LiveApp.__new__(LiveApp)
+    app._offset_seen = None
+    answers = iter([None, None, math.radians(62.34), math.radians(62.3), None, None, math.radians(-5.0)])
+    app.alignment = types.SimpleNamespace(enabled=True, offset=lambda now: (next(answers), ""))
+    seen = []
+    app._event = lambda t, text: seen.append((t, text))
+    for t in range(7):
+        app._watch_alignment(t)
+    tail = " (the autopilot's ENU from the localizer's world frame)"
+    assert seen == [(2, "heading to the autopilot's frame measured: +62.3 deg" + tail),
+                    (6, "heading to the autopilot's frame measured again: -5.0 deg" + tail)]
