@@ -61,7 +61,7 @@ import numpy as np
 
 from eval.config import LiveConfig, SaaConfig
 from hw.errors import ConfigError, SaaError
-from hw.mavlink import AttitudeTelemetry, MavlinkConfig
+from hw.mavlink import AttitudeTelemetry, BootClockMap, MavlinkConfig
 from saa_guidance.frames import HeadingAlignment
 
 __all__ = ["LiveApp", "LiveConfig", "LiveError", "LiveReport", "SaaConfig", "TOPICS", "live_nav_inputs"]
@@ -491,6 +491,7 @@ class LiveApp:
         self._odom_last_ns: int | None = None  # the last state sent as ODOMETRY (live.external_nav)
         self._odom_resets = 0  # ODOMETRY reset_counter: one more for each fresh localizer
         self._offset_seen: bool | None = None  # heading alignment: None never measured, then usable or not
+        self._ap_clock = BootClockMap()  # ATTITUDE time_boot_ms -> this host's clock
         self._made_run_dir = False
         self.tracks = None
         self.tracks_t_ns: int | None = None
@@ -632,6 +633,10 @@ class LiveApp:
         if self.link is not None:
             self.link.close()
         self.link = MavlinkLink(self.cfg.live.mavlink, self.clock_ns, on_message=self._on_mavlink).open()
+        # another autopilot: its clock and its frame are its own
+        self._ap_clock = BootClockMap()
+        self.alignment = HeadingAlignment(self.cfg.live.alignment)
+        self._offset_seen = None
 
     def nav_healthy_now(self) -> bool:
         """Whether the navigation estimate is healthy right now (drains the workers first)."""
@@ -900,8 +905,8 @@ class LiveApp:
         # autopilot
         self.link.tick()
         for rec in self.link.poll():
-            if isinstance(rec, AttitudeTelemetry):
-                self.alignment.add_autopilot(rec.t_ns, rec.yaw_enu_rad)
+            if isinstance(rec, AttitudeTelemetry):  # paired at its sample time, not its arrival
+                self.alignment.add_autopilot(self._ap_clock.update(rec.t_ns, rec.time_boot_ms), rec.yaw_enu_rad)
         # workers
         self._drain_workers()
 

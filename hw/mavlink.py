@@ -24,7 +24,7 @@ import math
 import os
 import struct
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +44,7 @@ __all__ = [
     "TYPE_MASK_VELOCITY",
     "TYPE_MASK_VELOCITY_YAW_RATE",
     "AttitudeTelemetry",
+    "BootClockMap",
     "CommandAck",
     "GlobalPositionTelemetry",
     "HeartbeatTelemetry",
@@ -413,6 +414,37 @@ class TelemetryDecoder:
         if mtype == "EXTENDED_SYS_STATE":
             return LandedStateTelemetry(t_ns, LANDED_STATES.get(int(msg.landed_state), "undefined"))
         return None
+
+
+class BootClockMap:
+    """The local time (ns, this host's clock) at which the autopilot stamped a message ``time_boot_ms``.
+
+    A message arrives after its stamp by the link and loop latency, which varies; the smallest arrival-minus-stamp
+    offset over the last ``window`` messages is the latency floor, and stamp + that offset is the best estimate of
+    when the sample was taken here (it removes the jitter of arrival, e.g. a message waiting in the socket for one
+    loop iteration). A stamp that goes backwards (the autopilot rebooted) or wraps starts the map afresh.
+    """
+
+    def __init__(self, window: int = 200) -> None:
+        self.window = int(window)
+        self._offsets: deque[tuple[int, int]] = deque()  # (index, offset ns), increasing offsets: a sliding min
+        self._n = 0
+        self._last_ms: int | None = None
+
+    def update(self, arrival_ns: int, time_boot_ms: int) -> int:
+        """Add one message that arrived at ``arrival_ns`` stamped ``time_boot_ms``; returns its sample time here."""
+        ms = int(time_boot_ms)
+        if self._last_ms is not None and ms < self._last_ms:
+            self._offsets.clear()
+        self._last_ms = ms
+        off = int(arrival_ns) - ms * 1_000_000
+        while self._offsets and self._offsets[-1][1] >= off:
+            self._offsets.pop()
+        self._offsets.append((self._n, off))
+        while self._offsets[0][0] <= self._n - self.window:
+            self._offsets.popleft()
+        self._n += 1
+        return ms * 1_000_000 + self._offsets[0][1]
 
 
 # ------------------------------------------------------------------------------------------------------ tlogs

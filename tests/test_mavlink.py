@@ -527,3 +527,22 @@ def test_mavlink_urls_are_checked_before_the_link_is_used():
     # before: 10 s later "no autopilot heartbeat (no traffic at all)", the name never mentioned
     with pytest.raises(MavlinkError, match=r"cannot resolve host 'nosuchhost.invalid'"):
         MavlinkLink(MavlinkConfig(url="udpout:nosuchhost.invalid:14550")).open()
+
+
+def test_boot_clock_map_takes_the_sample_time_from_the_latency_floor():
+    from hw.mavlink import BootClockMap
+
+    rng = np.random.default_rng(1)
+    m = BootClockMap(window=100)
+    offset_ns = 5_000_000_000_000  # this host's clock at the autopilot's boot
+    errors = []
+    for k in range(400):
+        boot_ms = 1000 + 50 * k
+        latency_ns = int(2e6 + rng.exponential(15e6))  # 2 ms floor, then up to tens of ms waiting for the loop
+        got = m.update(offset_ns + boot_ms * 1_000_000 + latency_ns, boot_ms)
+        if k >= 50:
+            errors.append(got - (offset_ns + boot_ms * 1_000_000))
+    errors = np.abs(np.array(errors)) * 1e-6
+    assert np.max(errors) < 3.0 and np.median(errors) < 2.5  # ms, against arrival jitter of up to ~100 ms
+    # the autopilot rebooted: its stamps start again, and so does the map
+    assert m.update(offset_ns + 99_000_000_000, 10) == offset_ns + 99_000_000_000
