@@ -74,6 +74,7 @@ class HeadingAlignment:
         self._att: deque[tuple[int, float]] = deque()  # ATTITUDE (t_ns, ENU yaw rad) newer than the last state
         self.n_pairs = 0
         self.n_unpaired = 0
+        self._memo: tuple | None = None  # ((t_ns, n_pairs, pairs kept), offset())
 
     @property
     def enabled(self) -> bool:
@@ -137,11 +138,21 @@ class HeadingAlignment:
             self._pairs.popleft()
 
     def offset(self, t_ns: int) -> tuple[float | None, str]:
-        """(offset rad, "") or (None, why it is unusable) at ``t_ns``; (0, "") when the mode is ``none``."""
+        """(offset rad, "") or (None, why it is unusable) at ``t_ns``; (0, "") when the mode is ``none``. Asked
+        again at the same time with no new pair, the answer is the one already computed (the live loop asks for
+        its health, its events, the mission and the setpoint in one tick)."""
         if not self.enabled:
             return 0.0, ""
-        c = self.cfg
         t_ns = int(t_ns)
+        key = (t_ns, self.n_pairs, len(self._pairs))
+        if self._memo is not None and self._memo[0] == key:
+            return self._memo[1]
+        out = self._offset(t_ns)
+        self._memo = (key, out)
+        return out
+
+    def _offset(self, t_ns: int) -> tuple[float | None, str]:
+        c = self.cfg
         recent = [o for t, o in self._pairs if t >= t_ns - int(c.window_s * 1e9)]
         # (the reasons carry no running numbers: the supervisor logs every change of its reason)
         if not self._pairs or t_ns - self._pairs[-1][0] > c.max_age_s * 1e9:
