@@ -754,4 +754,5 @@ class KittiRecording(Recording):
         return [StreamInfo(name=n, kind=k, msgtype="kitti", count=c) for n, (k, c, _) in self._streams.items()]
 
     def __iter__(self) -> Iterator[Record]:
+        self._check_open()
         return merge_in_time({n: gen() for n, (_, _, gen) in self._streams.items()}, self.skipped)

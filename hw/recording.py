@@ -78,6 +78,7 @@ class Recording(abc.ABC):
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self.skipped = SkipCounter()
+        self._closed = False
 
     @abc.abstractmethod
     def streams(self) -> list[StreamInfo]:
@@ -90,8 +91,13 @@ class Recording(abc.ABC):
     def kinds(self) -> set[str]:
         return {s.kind for s in self.streams()}
 
-    def close(self) -> None:  # noqa: B027 - readers without open handles need nothing
-        pass
+    def close(self) -> None:
+        """Release the reader's files; a closed recording refuses to be read again (as a bag must)."""
+        self._closed = True
+
+    def _check_open(self) -> None:
+        if getattr(self, "_closed", False):
+            raise ReaderError(f"{self.path}: recording is closed")
 
     def __enter__(self) -> Recording:
         return self

@@ -753,6 +753,7 @@ class RosbagRecording(Recording):
         return out
 
     def close(self) -> None:
+        super().close()
         if self._reader is not None:
             try:
                 self._reader.close()

@@ -938,6 +938,10 @@ class VectorNavRecording(Recording):
         return out
 
     def __iter__(self) -> Iterator[Record]:
+        self._check_open()
+        return self._iter_records()
+
+    def _iter_records(self) -> Iterator[Record]:
         # Each stream re-reads the file (lazily, so memory stays flat for long logs); the first one counts the
         # damage for all, since every pass meets the same frames.
         self.errors = []

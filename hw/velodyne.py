@@ -851,6 +851,10 @@ class PcapRecording(Recording):
         ]
 
     def __iter__(self) -> Iterator[LidarScan]:
+        self._check_open()
+        return self._iter_scans()
+
+    def _iter_scans(self) -> Iterator[LidarScan]:
         if not self.lidar_wanted:
             return
         from hw.pcap import iter_udp

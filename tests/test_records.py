@@ -48,3 +48,18 @@ def test_gnss_fix_names_a_field_that_is_not_a_number():
     with pytest.raises(RecordError, match="GnssFix.alt_m: expected a number, got None"):
         GnssFix(1, 48.1, 8.4, None)
     assert GnssFix(1, np.float32(48.5), 8, 100).lat_deg == 48.5
+
+
+@pytest.mark.parametrize("rel", ["kitti00", "lidar_pcap/vlp16.pcap", "vectornav/VectorNav_Static/vn310-imu.vnbin"])
+def test_every_reader_refuses_to_be_read_after_close_as_a_bag_does(shared_data, rel):
+    # before: KITTI, pcap and VectorNav readers silently reopened their files after close
+    from conftest import data_file
+
+    from hw.errors import ReaderError
+    from hw.recording import open_recording
+
+    rec = open_recording(data_file(shared_data, rel))
+    with rec:
+        assert next(iter(rec)) is not None
+    with pytest.raises(ReaderError, match="recording is closed"):
+        iter(rec)
