@@ -58,6 +58,45 @@ def packet_bytes(groups: dict[str, list[str]]) -> int:
     return n
 
 
+_TIME_KEYS = ("time.TimeStartup", "common.TimeStartup", "time.TimeGps", "common.TimeGps")
+
+
+def _output_keys(groups: dict[str, list[str]]) -> set[str]:
+    """The 'group.Name' keys a packet of these groups decodes to (a compound field gives its parts)."""
+    from hw.vectornav import GROUPS
+
+    index = {name: i for i, (name, _) in enumerate(GROUPS)}
+    keys: set[str] = set()
+    for gname, names in groups.items():
+        if gname not in index:
+            continue  # packet_bytes names it
+        table = {fd.name: fd for fd in GROUPS[index[gname]][1].values()}
+        for name in names:
+            fd = table.get(name)
+            if fd is not None:
+                keys.update(f"{gname}.{p}" for p, _, _ in fd.parts) if fd.parts else keys.add(f"{gname}.{name}")
+    return keys
+
+
+def _missing_for_driver(groups: dict[str, list[str]], imu_source: str | None) -> list[str]:
+    """What an output lacks for the driver to make records of it: a time field, and an accelerometer and gyro
+    pair (IMU output, ``imu_source`` given) or a GNSS position (GNSS output)."""
+    keys = _output_keys(groups)
+    missing = []
+    if not keys & set(_TIME_KEYS):
+        missing.append("a time field (time.TimeStartup, the driver's clock)")
+    if imu_source is not None:
+        pairs = [("imu.UncompAccel", "imu.UncompGyro"), ("common.UncompAccel", "common.UncompGyro")]
+        if imu_source == "compensated":
+            pairs = [("imu.Accel", "imu.AngularRate"), ("common.Accel", "common.AngularRate"), *pairs]
+        if not any(a in keys and g in keys for a, g in pairs):
+            missing.append(f"an accelerometer and gyro pair for imu_source {imu_source!r} (" +
+                           ", ".join(f"{a}+{g.split('.')[1]}" for a, g in pairs) + ")")
+    elif not keys & {"gnss1.PosLla", "gnss2.PosLla"}:
+        missing.append("a GNSS position (gnss1.PosLla)")
+    return missing
+
+
 class VnSerialConfig(StrictConfig):
     """The VN-200's serial port and binary outputs."""
 
@@ -87,6 +126,23 @@ class VnSerialConfig(StrictConfig):
                 f"binary outputs need {bps * 10:.0f} bit/s, more than 90% of {self.baud} baud: raise the baud rate "
                 "or lower rate_hz"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _outputs_carry_what_the_driver_reads(self) -> VnSerialConfig:
+        # A groups mapping given in a config replaces the default whole (a register's content is what is listed,
+        # so a group can be left out); one that lost the time or the IMU fields would stream packets that make no
+        # record, which the live app would only see as a silent IMU.
+        outputs = [("imu_groups", self.imu_groups, self.imu_source, DEFAULT_IMU_GROUPS)]
+        if self.gnss_rate_hz is not None:
+            outputs.append(("gnss_groups", self.gnss_groups, None, DEFAULT_GNSS_GROUPS))
+        for name, groups, source, default in outputs:
+            missing = _missing_for_driver(groups, source)
+            if missing:
+                raise ValueError(
+                    f"{name} lacks {' and '.join(missing)}; a groups mapping replaces the default whole, so list "
+                    f"every group (default: {default})"
+                )
         return self
 
 

@@ -386,3 +386,27 @@ def test_the_heading_to_the_autopilots_frame_is_an_event_when_measured_lost_and_
     tail = " (the autopilot's ENU from the localizer's world frame)"
     assert seen == [(2, "heading to the autopilot's frame measured: +62.3 deg" + tail),
                     (6, "heading to the autopilot's frame measured again: -5.0 deg" + tail)]
+
+
+def test_a_partial_vn200_groups_mapping_that_lost_what_the_driver_reads_is_refused_by_name(tmp_path):
+    # a groups mapping replaces the default whole (a register holds what is listed); before, one that left out the
+    # time group was accepted and the live IMU would have streamed packets making no sample
+    (tmp_path / "notime.yaml").write_text("live:\n  vn200:\n    imu_groups:\n      imu: [Accel, AngularRate]\n")
+    with pytest.raises(ConfigError, match=r"notime.yaml: invalid configuration: live.vn200.*imu_groups lacks a time "
+                                          r"field.*list every group \(default: "):
+        load_config(tmp_path / "notime.yaml")
+    (tmp_path / "nogyro.yaml").write_text(
+        "live:\n  vn200:\n    imu_source: uncompensated\n    imu_groups:\n      time: [TimeStartup]\n"
+        "      imu: [Accel, AngularRate]\n")
+    with pytest.raises(ConfigError, match=r"imu_groups lacks an accelerometer and gyro pair for imu_source "
+                                          r"'uncompensated'"):
+        load_config(tmp_path / "nogyro.yaml")
+    (tmp_path / "nopos.yaml").write_text("live:\n  vn200:\n    gnss_groups:\n      time: [TimeStartup]\n")
+    with pytest.raises(ConfigError, match=r"gnss_groups lacks a GNSS position"):
+        load_config(tmp_path / "nopos.yaml")
+    # a complete mapping is taken as given, and a GNSS output that is off needs no GNSS fields
+    (tmp_path / "ok.yaml").write_text(
+        "live:\n  vn200:\n    imu_source: uncompensated\n    gnss_rate_hz: null\n    gnss_groups: {}\n"
+        "    imu_groups:\n      common: [TimeStartup, Imu]\n")
+    c = load_config(tmp_path / "ok.yaml")
+    assert c.live.vn200.imu_groups == {"common": ["TimeStartup", "Imu"]} and c.live.vn200.gnss_rate_hz is None
