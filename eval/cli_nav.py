@@ -52,26 +52,29 @@ def _write_tum(path: Path, states, option: str = "--out") -> None:
                 fh.write(f"{s.t_ns * 1e-9:.9f} {x:.6f} {y:.6f} {z:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
 
 
-def umeyama_ate(est_xyz: np.ndarray, ref_xyz: np.ndarray) -> float:
-    """Position RMSE (m) after the best rigid SE(3) alignment (Umeyama, no scale) of est onto ref; NaN when the
-    positions cannot be aligned (a hover: nearly a single point)."""
+def umeyama_ate(est_xyz: np.ndarray, ref_xyz: np.ndarray) -> tuple[float, str]:
+    """Position RMSE (m) after the best rigid SE(3) alignment (Umeyama, no scale) of est onto ref, and "" ; NaN and
+    the reason when the positions cannot be aligned (a hover or a straight line: the rotation is not determined)."""
     from eval.trajectory import EvalError, align_se3
 
     try:
         al = align_se3(est_xyz, ref_xyz)
-    except EvalError:
-        return float("nan")
-    return float(np.sqrt(np.mean(np.sum((est_xyz @ al.R.T + al.t - ref_xyz) ** 2, axis=1))))
+    except EvalError as err:
+        return float("nan"), str(err).split(";")[0]
+    return float(np.sqrt(np.mean(np.sum((est_xyz @ al.R.T + al.t - ref_xyz) ** 2, axis=1)))), ""
 
 
-def _ate_against(truth_t: np.ndarray, truth_p: np.ndarray, states) -> float:
-    """ATE of the states against truth positions interpolated at their times (states outside the truth dropped)."""
-    if len(states) < 3 or truth_t.size < 2:
-        return float("nan")
+def _ate_against(truth_t: np.ndarray, truth_p: np.ndarray, states) -> tuple[float, str]:
+    """ATE of the states against truth positions interpolated at their times (states outside the truth dropped),
+    and "" ; NaN and the reason when it cannot be computed."""
+    if truth_t.size < 2:
+        return float("nan"), "the recording has no body truth (a PoseStamped stream of child frame 'body')"
+    if len(states) < 3:
+        return float("nan"), f"{len(states)} scan states (3 needed)"
     t = np.array([s.t_ns for s in states], dtype=np.int64)
     ok = (t >= truth_t[0]) & (t <= truth_t[-1])
     if ok.sum() < 3:
-        return float("nan")
+        return float("nan"), f"{int(ok.sum())} scan states inside the truth's time span (3 needed)"
     P = np.array([s.position_m for s in states])[ok]
     ref = np.stack([np.interp(t[ok], truth_t, truth_p[:, i]) for i in range(3)], axis=1)
     return umeyama_ate(P, ref)
@@ -222,12 +225,13 @@ def bench_nav(
     for col in ("mode", "scans out", "median ms", "p95 ms", "throughput scans/s", "ATE m (SE3)", "re-inits"):
         table.add_column(col, justify="right")
     res = {}
+    ate_why: dict[str, str] = {}
     for name in locs:
         ms = np.array(lat[name]) * 1e3
         med = float(np.median(ms)) if ms.size else float("nan")
         p95 = float(np.percentile(ms, 95)) if ms.size else float("nan")
         thr = len(states[name]) / total[name] if total[name] > 0 else float("nan")
-        ate = _ate_against(tt, tp, states[name])
+        ate, ate_why[name] = _ate_against(tt, tp, states[name])
         res[name] = (med, p95, thr, ate)
         table.add_row(
             name,
@@ -244,6 +248,9 @@ def bench_nav(
         f"ratio fused / KISS-ICP-only: median latency {f[0] / k[0]:.3f} (target <= 1.25), p95 {f[1] / k[1]:.3f}, "
         f"processing time per scan {k[2] / f[2]:.3f}; ATE {f[3] / k[3]:.3f} (target <= 0.6)"
     )
+    for name, why in ate_why.items():
+        if why:
+            console.print(f"ATE of {name} not computed: {why}")
     console.print(f"fused median latency {f[0]:.2f} ms per scan (target <= 20 ms per VLP-16 scan)")
     console.print(f"skipped (fused): {locs['fused'].skipped.summary()}")
     del locs, states

@@ -348,3 +348,24 @@ def test_bench_nav_prints_both_modes_their_ratios_and_the_memory_run(sim_bag):
     assert "fused median latency" in out and "(target <= 20 ms per VLP-16 scan)" in out
     assert "memory: one continuous simulated flight of 0.3 min" in out
     assert "peak growth" in out and "map trims to the point budget 0 (budget 350000 points)" in out
+
+
+def test_bench_nav_ate_says_why_it_is_not_a_number():
+    # before: a short straight recording printed "ATE nan" with no reason
+    from types import SimpleNamespace
+
+    from eval.cli_nav import _ate_against
+
+    t = np.arange(10, dtype=np.int64) * 100_000_000
+    line = np.stack([np.arange(10.0), np.zeros(10), np.zeros(10)], axis=1)
+    states = [SimpleNamespace(t_ns=int(ti), position_m=p + 0.01) for ti, p in zip(t, line, strict=True)]
+    ate, why = _ate_against(np.array([], dtype=np.int64), np.zeros((0, 3)), states)
+    assert np.isnan(ate) and "no body truth" in why
+    ate, why = _ate_against(t, line, states)
+    assert np.isnan(ate) and "straight line" in why
+    ate, why = _ate_against(t + 10_000_000_000, line, states)
+    assert np.isnan(ate) and "0 scan states inside the truth's time span" in why
+    turn = np.stack([np.arange(10.0), 0.1 * np.arange(10.0) ** 2, np.zeros(10)], axis=1)
+    states = [SimpleNamespace(t_ns=int(ti), position_m=p) for ti, p in zip(t, turn, strict=True)]
+    ate, why = _ate_against(t, turn, states)
+    assert ate < 1e-9 and why == ""
