@@ -324,7 +324,12 @@ class PredictiveConfig(_Strict):
     response_lag_s: float = Field(
         0.25, ge=0, le=3.0,
         description="extra ownship response delay in the prediction beyond latency_s (the autopilot's transport delay, "
-        "the 10 Hz setpoint hold and what the lead leaves of the autopilot's own shaping lag), s",
+        "the 10 Hz setpoint hold and what the lead leaves of the autopilot's own shaping lag), s. Against the fitted "
+        "ArduCopter model behind the command shaper (step commands from a 2.9 m/s cruise), 0.1 matches the response "
+        "best and 0.25 predicts 0.3-0.5 m less displacement at 2 s (session 26); the margin is kept: seed 7, 1000, "
+        "predictive: 0.1 gives 16 envelope NMACs (54, 508, 741, 747 new; 394, 855 fixed), LoWC 412 -> 400, dev p95 "
+        "7.60 -> 8.48 m, return p95 11.3 -> 11.8 s; 0.35 gives 14 (741, 747 new; 394, 855 fixed), all NMACs 212 -> "
+        "214, LoWC 416, return p95 11.6 s",
     )
     tentative_min_hits: int = Field(
         2, ge=1, le=10,
@@ -476,7 +481,9 @@ class PredictiveConfig(_Strict):
         description="best effort: share of the sigma shrink applied to the NMAC margins that rank the candidates "
         "(1: the full k sigma of the well-clear probe). 0 lets climbs and descents rank (a 2 m shrink on the 1 m "
         "vertical NMAC half-height makes them look useless), meant with the velocity fit and the turning "
-        "hypotheses; together they did not reduce NMACs (seeds 3, 7, 11), so 1 stays the default",
+        "hypotheses; together they did not reduce NMACs (seeds 3, 7, 11), so 1 stays the default. The vertical shrink "
+        "alone off (horizontal kept; session 26, seed 7, 1000): 28 envelope NMACs against 14 (15 new, 778 fixed), "
+        "all NMACs 212 -> 234: a descent under a co-altitude track is only safe with its climb-rate uncertainty",
     )
     manoeuvre_turn_rate_radps: float = Field(
         0.0, ge=0, le=2.0,
@@ -550,7 +557,12 @@ class PredictiveConfig(_Strict):
     escape_horizon_s: float = Field(3.0, gt=0, le=30.0, description="time-to-NMAC that triggers the escape, s")
     return_min_s: float = Field(2.0, gt=0, description="shortest return re-plan, s")
     return_max_s: float = Field(20.0, gt=0, description="longest return re-plan, s")
-    return_speed_mps: float = Field(2.5, gt=0, description="average speed used to time the return spline, m/s")
+    return_speed_mps: float = Field(
+        2.5, gt=0,
+        description="average speed used to time the return spline, m/s. 3.0 (session 26): seed 7, 1000: the same "
+        "NMACs and LoWC, return p95 11.3 -> 11.5 s, dev p95 7.60 -> 7.63 m; seed 11, 400: return p95 12.0 -> 11.7 s "
+        "(the field's 11.5)",
+    )
     return_timing: Literal["speed", "limits"] = Field(
         "speed",
         description="speed: the return spline lasts 2 e / return_speed_mps (e: the offset, m), stretched until its "
