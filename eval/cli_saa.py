@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -156,10 +157,17 @@ def saa_eval(
         table.add_row(
             p, f"{m['nmac_rate']:.3f}", f"{m['lowc_rate']:.3f}", f"{m['risk_ratio_nmac']:.3f}",
             str(f.get("nmac_count", "-")), f"{f.get('risk_ratio_nmac', float('nan')):.3f}",
-            f"{m['min_sep_p5_m']:.2f} m", f"{m['max_dev_p95_m']:.2f} m", f"{m['return_time_p95_s']:.1f} s",
+            f"{m['min_sep_p5_m']:.2f} m", f"{m['max_dev_p95_m']:.2f} m",
+            f"{m['return_time_p95_s']:.1f} s" if math.isfinite(m["return_time_p95_s"]) else "not bounded",
             f"{m['peak_jerk_p95_mps3']:.2f}",
         )
     console.print(table)
+    al = report["all"]
+    console.print(
+        "not back on the path when the encounter ended (return p95 counts them as never returned; at their "
+        "excursion so far it would be): " + ", ".join(
+            f"{p} {al[p]['not_returned_count']} ({al[p]['return_time_p95_observed_s']:.1f} s)" for p in enc.POLICIES)
+    )
     console.print("feasibility: " + ", ".join(f"{k}: {v}" for k, v in report["feasibility_reasons"].items()))
     fj = report["feasible_jerk_aware"]
     console.print(

@@ -6,7 +6,8 @@ recording: lag, acceleration and jerk limits, the 3 s GUID_TIMEOUT).
 
 Per encounter and policy: minimum 3-D separation, NMAC and loss of well clear, maximum cross-track deviation from the
 nominal path, extra path length, time to return within 0.5 m of the path (the longest excursion beyond 0.5 m,
-excursions less than ``return_settle_s`` apart counting as one), peak jerk.
+excursions less than ``return_settle_s`` apart counting as one; ``returned`` False when the ownship is still beyond
+it at the end, and the p95 then counts that encounter as never returned), peak jerk.
 
 Latency. The simulated sensing-to-actuation latency is GuidanceConfig.latency_s (0.5 s): a scan's tracker output
 reaches guidance ``sensing_delay_s`` (0.2 s) after the scan, the setpoint reaches the autopilot ``actuation_delay_s``
@@ -1013,7 +1014,26 @@ def _p(x: Sequence[float], q: float) -> float:
     return float(np.percentile(a, q)) if a.size else float("nan")
 
 
+def _p_censored(x: Sequence[float], censored: Sequence[bool], q: float) -> float:
+    """Percentile ``q`` of durations of which the ``censored`` ones only have a lower bound (still running when the
+    record ended), counted as never ending: an upper bound on the true percentile, infinite when the censored ones
+    reach it (NaN for no data). The linear interpolation of ``np.percentile``."""
+    a = np.where(np.asarray(censored, dtype=bool), np.inf, np.asarray(x, dtype=float))
+    a = np.sort(a[~np.isnan(a)])
+    if not a.size:
+        return float("nan")
+    pos = q / 100.0 * (a.size - 1)
+    lo, hi = int(np.floor(pos)), int(np.ceil(pos))
+    if not np.isfinite(a[hi]):
+        return float("inf")
+    return float(a[lo] + (pos - lo) * (a[hi] - a[lo]))
+
+
 def _policy_stats(rows: list[dict], policy: str, ref_nmac_rate: float | None) -> dict:
+    """The issue's figures of one policy over ``rows``. ``return_time_p95_s`` counts an encounter whose ownship was
+    not back on the path when the simulation ended as never returned (see :func:`_p_censored`): its excursion so
+    far is only a lower bound, and counting it at that (as until session 26) understated the p95 of the policy
+    that is still away most often (seed 7: predictive 11.3 s with 38 still away, against 13.5 s)."""
     rs = [r["results"][policy] for r in rows]
     n = len(rs)
     nmac = sum(r["nmac"] for r in rs) / n if n else float("nan")
@@ -1024,7 +1044,7 @@ def _policy_stats(rows: list[dict], policy: str, ref_nmac_rate: float | None) ->
         risk_ratio_nmac=(nmac / ref_nmac_rate) if ref_nmac_rate else float("nan"),
         min_sep_p5_m=_p([r["min_sep_m"] for r in rs], 5),
         max_dev_p95_m=_p([r["max_dev_m"] for r in rs], 95),
-        return_time_p95_s=_p([r["return_time_s"] for r in rs], 95),
+        return_time_p95_s=_p_censored([r["return_time_s"] for r in rs], [not r["returned"] for r in rs], 95),
         peak_jerk_p95_mps3=_p([r["peak_jerk_mps3"] for r in rs], 95),
     )
 
@@ -1049,6 +1069,10 @@ def aggregate(rows: list[dict]) -> tuple[dict, dict]:
         for p in POLICIES:
             s = _policy_stats(sub, p, r0)
             s["nmac_count"] = int(sum(r["results"][p]["nmac"] for r in sub))
+            # Not back within the return tolerance when the encounter ended: return_time_p95_s counts them as never
+            # returned (an upper bound); the p95 of the excursions as observed (a lower bound) beside it.
+            s["not_returned_count"] = int(sum(not r["results"][p]["returned"] for r in sub))
+            s["return_time_p95_observed_s"] = _p([r["results"][p]["return_time_s"] for r in sub], 95)
             s["lowc_count"] = int(sum(r["results"][p]["lowc"] for r in sub))
             s["lowc_risk_ratio"] = (s["lowc_rate"] / _policy_stats(sub, "none", None)["lowc_rate"]
                                     if _policy_stats(sub, "none", None)["lowc_rate"] else float("nan"))

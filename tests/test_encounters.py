@@ -683,3 +683,26 @@ def test_saa_eval_without_ray_installed_says_so_before_writing(tmp_path, monkeyp
         assert one_error(monkeypatch, capsys, "saa-eval", "--encounters", "1", "--ray", address, "--out",
                          tmp_path / "o") == "saa: error: --ray needs Ray: pip install 'saa[ray]'"
     assert not (tmp_path / "o").exists()
+
+
+def test_return_p95_counts_an_ownship_still_away_at_the_end_as_never_returned():
+    # before: an encounter that ended with the ownship still off the path entered the p95 at its excursion so far
+    # (a lower bound), which understated the p95 of the policy that is still away most often
+    from eval.encounters import _p_censored, _policy_stats
+
+    def row(ret_s, returned):
+        return {"results": {"predictive": dict(nmac=False, lowc=False, min_sep_m=5.0, max_dev_m=1.0,
+                                               return_time_s=ret_s, returned=returned, peak_jerk_mps3=1.0)}}
+
+    back = [row(float(k), True) for k in range(1, 41)]  # 1..40 s, all back on the path
+    assert _policy_stats(back, "predictive", None)["return_time_p95_s"] == pytest.approx(np.percentile(
+        np.arange(1.0, 41.0), 95))
+    # two short excursions still running at the end (2 s so far): counted as never returned, they move the p95 up
+    # to the next observed times instead of adding two short ones at the bottom
+    away = back[:38] + [row(2.0, False), row(2.0, False)]
+    p_away = _policy_stats(away, "predictive", None)["return_time_p95_s"]
+    assert p_away > np.percentile([r["results"]["predictive"]["return_time_s"] for r in away], 95)
+    assert p_away == pytest.approx(_p_censored(list(range(1, 39)) + [np.inf, np.inf], [False] * 40, 95))
+    # still away in more than 5 %: the p95 is not bounded by the record (infinite, null in metrics.json)
+    assert _policy_stats(back[:30] + [row(2.0, False)] * 10, "predictive", None)["return_time_p95_s"] == np.inf
+    assert np.isnan(_p_censored([], [], 95))
