@@ -808,7 +808,9 @@ class RosbagRecording(Recording):
 
         ros1 = _Ros1BadChunks(reader)
         t_last, n_at_last, resume_skip = None, 0, 0
-        stuck_at, stuck = -1, 0  # failures with no message read in between: a fourth ends the read
+        # record-level failures with no message read in between: a fourth ends the read. A dropped chunk resets the
+        # count: it leaves the index for good, so there are at most as many of them as chunks (damaged neighbours).
+        stuck_at, stuck = -1, 0
         while True:
             if self._reader is None:  # closed under a live iterator: rosbags would fail as if the file were damaged
                 raise ReaderError(f"{self.path}: recording was closed while it was being read")
@@ -830,6 +832,7 @@ class RosbagRecording(Recording):
                     self.skipped.skip(self.path.name, what)
                     if lost is not None:  # a whole chunk
                         self.skipped.skip(self.path.name, "messages in them", lost)
+                        stuck = 0
                     self.last_error = f"{self.path.name}: after {last}: {type(err).__name__}: {err}"
                     src = ros1.reader.messages(connections=conns, start=t_last)
                     resume_skip = n_at_last if t_last is not None else 0

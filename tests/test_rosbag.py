@@ -23,13 +23,16 @@ T0 = 1_432_235_498_000_000_000  # an epoch-scale stamp, as real bags carry
 class Ros1Bag:
     """Build a tiny ROS 1 bag with rosbags' own writer and typestore (what a ROS 1 recorder produces)."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, bz2_chunk_bytes: int | None = None) -> None:
         from rosbags.rosbag1 import Writer
         from rosbags.typesys import Stores, get_typestore
 
         self.ts = get_typestore(Stores.ROS1_NOETIC)
         self.T = self.ts.types
         self.w = Writer(path)
+        if bz2_chunk_bytes is not None:  # bz2-compressed chunks of about this many bytes, as `rosbag record -j`
+            self.w.set_compression(Writer.CompressionFormat.BZ2)
+            self.w.chunk_threshold = bz2_chunk_bytes
         self.w.open()
         self.conns: dict[str, object] = {}
 
@@ -157,6 +160,32 @@ def test_husky_bag_corrupt_chunk_is_skipped_and_the_rest_read(shared_data, tmp_p
     assert set(got) <= set(good) and len(set(got)) == len(got)  # nothing invented, nothing twice
     assert got[-1] == good[-1]  # read to the end
     assert [t for _, t in got] == sorted(t for _, t in got)
+
+
+def test_ros1_neighbouring_chunks_that_do_not_decompress_are_all_skipped(tmp_path):
+    # before: a fourth failure with no message read in between ended the read, so four damaged chunks in a row
+    # (the first four here) made the bag unreadable ("cannot read past start of file"), the good chunks after them
+    # lost with it, while three were skipped. Each dropped chunk leaves the index for good: it is progress.
+    from rosbags.rosbag1 import Reader as Reader1
+
+    path = tmp_path / "j.bag"
+    b = Ros1Bag(path, bz2_chunk_bytes=4096)
+    for k in range(400):
+        b.imu("/imu", T0 + k * 10_000_000)
+    b.close()
+    with Reader1(path) as r:
+        chunks = sorted((ch.datapos, ch.datasize) for ch in r.chunks.values())
+        per_chunk = [sum(1 for e in r.indexes[0] if e.chunk_pos == pos) for pos in sorted(r.chunks)]
+    assert len(chunks) >= 8
+    data = bytearray(path.read_bytes())
+    for datapos, size in chunks[:5]:
+        data[datapos + size // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with open_recording(path) as rec:
+        got = [r.t_ns for r in rec]
+        skipped = dict(rec.skipped)
+    assert skipped == {("j.bag", "chunks that do not decompress"): 5, ("j.bag", "messages in them"): sum(per_chunk[:5])}
+    assert got == [T0 + k * 10_000_000 for k in range(sum(per_chunk[:5]), 400)]
 
 
 def test_ros1_message_record_that_does_not_parse_is_skipped(tmp_path):
