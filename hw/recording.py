@@ -190,6 +190,9 @@ def _ordered(name: str, records: Iterable[Record], skipped: SkipCounter, window_
         heapq.heappush(heap, (t, next(counter), rec))
         while heap and heap[0][0] < t - window_ns:
             tt, _, r = heapq.heappop(heap)
+            if last_out is not None and tt == last_out:  # its twin was still in the window when it came
+                skipped.skip(name, "duplicate stamps")
+                continue
             last_out = tt
             yield r
     while heap:

@@ -72,6 +72,20 @@ def test_merge_in_time_drops_the_glitch_instead_of_sorting_it_to_the_end():
     assert sk == {("imu", "records with a stamp far off their neighbours"): 1}
 
 
+def test_merge_in_time_drops_a_message_logged_twice_in_the_middle_of_a_stream():
+    # before: only a duplicate still in the re-order window at the end of the stream was dropped; one in the middle
+    # (a message logged twice, five times here) was yielded every time, so an IMU stream gave samples 0 s apart
+    def imu(t_s):
+        return ImuSample(int(round(t_s * S)), np.array([0.0, 0.0, 9.8]), np.zeros(3))
+
+    stamps = [i * 0.005 for i in range(200)]
+    stream = [imu(t) for t in stamps[:100]] + [imu(stamps[100])] * 4 + [imu(t) for t in stamps[100:]]
+    sk = SkipCounter()
+    out = [r.t_ns for r in merge_in_time({"imu": stream}, sk)]
+    assert out == [int(round(t * S)) for t in stamps]
+    assert sk == {("imu", "duplicate stamps"): 4}
+
+
 def _pcap_records(data: bytes) -> list[int]:
     """Byte offsets of the record headers of a classic little-endian pcap."""
     assert data[:4] == b"\xd4\xc3\xb2\xa1"
