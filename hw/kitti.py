@@ -69,6 +69,9 @@ SHARED_IMU = "KittiEquivBiasedImu.txt"
 SHARED_GPS = "KittiGps_converted.txt"
 SHARED_IMU_METADATA = "KittiEquivBiasedImu_metadata.txt"
 SCAN_PERIOD_S = 0.1
+# A .bin point farther than this (the HDL-64E reaches 120 m) or with a reflectance outside KITTI's 0-1 is damage,
+# e.g. a float whose exponent byte was flipped: 1e37 m, or a reflectance that overflows the 0-255 intensity scale.
+KITTI_MAX_POINT_RANGE_M = 1000.0
 KITTI_ACCEL_BIAS_WALK_FLOOR = 0.01  # m/s^2/sqrt(s); see kitti_imu_noise
 
 
@@ -362,11 +365,15 @@ def kitti_scan_to_lidar_scan(
 ) -> tuple[LidarScan | None, int]:
     """Turn a KITTI (N, 4) float32 x, y, z, reflectance array into a time-sorted LidarScan starting at t_start_ns.
 
-    Returns (scan or None when no finite point is left, number of non-finite points dropped). See the module doc
-    for the per-point time (from azimuth, sweep starting facing backwards, clockwise) and the rebuilt ring.
+    Returns (scan or None when no good point is left, number of damaged points dropped: non-finite, reflectance
+    outside 0-1 or farther than ``KITTI_MAX_POINT_RANGE_M``). See the module doc for the per-point time (from
+    azimuth, sweep starting facing backwards, clockwise) and the rebuilt ring.
     """
     pts = np.asarray(points, dtype=np.float32).reshape(-1, 4)
-    ok = np.all(np.isfinite(pts), axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):  # a damaged float squares to inf: judged below
+        ok = np.all(np.isfinite(pts), axis=1) & (pts[:, 3] >= 0.0) & (pts[:, 3] <= 1.0)
+        ok &= np.einsum("ij,ij->i", pts[:, :3].astype(np.float64), pts[:, :3].astype(np.float64)) <= (
+            KITTI_MAX_POINT_RANGE_M**2)
     n_bad = int(pts.shape[0] - np.count_nonzero(ok))
     pts = pts[ok]
     if pts.shape[0] == 0:
@@ -530,7 +537,7 @@ class KittiRecording(Recording):
                     continue
                 scan, n_bad = kitti_scan_to_lidar_scan(np.frombuffer(raw, np.float32), int(t0), float(per))
                 if n_bad:
-                    self.skipped.skip(name, "non-finite points", n_bad)
+                    self.skipped.skip(name, "non-finite or out-of-range points", n_bad)
                 if scan is None:
                     self.skipped.skip(name, "empty scans")
                     continue

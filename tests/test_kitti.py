@@ -188,6 +188,26 @@ def test_odometry_layout(tmp_path):
         assert len(list(rec)) == len(recs)
 
 
+def test_scan_points_with_a_damaged_exponent_are_counted_and_dropped(tmp_path):
+    # before: a reflectance of 8.5e37 (a flipped exponent byte) overflowed the 0-255 intensity scale and the read
+    # ended with "LidarScan.intensity: 1 non-finite value(s)", naming no file, after an overflow warning; a point
+    # 1e37 m away was kept as it was
+    seq = _odometry_folder(tmp_path)
+    f = seq / "velodyne" / "000002.bin"
+    pts = np.fromfile(f, np.float32).reshape(-1, 4)
+    pts[10, 3] = 8.5e37
+    pts[11, 0] = 1e37
+    pts[12, 3] = -0.5
+    pts.tofile(f)
+    with open_recording(seq, kinds=["lidar"]) as rec:
+        scans = list(rec)
+        assert rec.skipped == {("velodyne", "non-finite or out-of-range points"): 3}
+    assert [s.n_points for s in scans] == [500, 500, 497, 500]
+    assert np.abs(scans[2].points_xyz).max() < 30.0 and scans[2].intensity.max() <= 255.0
+    scan, n_bad = kitti_scan_to_lidar_scan(pts, 0)
+    assert n_bad == 3 and scan.n_points == 497
+
+
 def test_raw_layout(tmp_path, shared_data):
     src = shared_data / "camera_lidar" / "kitti_raw_calib"
     if not src.is_dir():
