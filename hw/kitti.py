@@ -44,7 +44,16 @@ import numpy as np
 
 from hw.errors import ReaderError
 from hw.recording import Recording, StreamInfo, merge_in_time
-from hw.records import GnssFix, GnssStatus, ImuSample, LidarScan, PoseStamped, Record
+from hw.records import (
+    MAX_IMU_ACCEL_MPS2,
+    MAX_IMU_GYRO_RADPS,
+    GnssFix,
+    GnssStatus,
+    ImuSample,
+    LidarScan,
+    PoseStamped,
+    Record,
+)
 
 __all__ = [
     "KITTI_NOMINAL_ORIGIN_LLA",
@@ -196,6 +205,16 @@ def _loadtxt(path: Path, what: str, n_cols: int | None = None, skipped=None, str
     if not rows:
         raise ReaderError(f"{path}: cannot parse {what}: no row of {width} numbers")
     return np.asarray(rows, dtype=np.float64)
+
+
+def _imu_in_range(acc: np.ndarray, gyr: np.ndarray, skipped, stream: str) -> np.ndarray:
+    """Mask of the (N, 3) accelerometer / gyro rows within any IMU's range (a damaged field reads 1e30 as readily
+    as a number); the others are counted in ``skipped`` under ``stream``."""
+    with np.errstate(invalid="ignore"):
+        ok = (np.abs(acc) <= MAX_IMU_ACCEL_MPS2).all(axis=1) & (np.abs(gyr) <= MAX_IMU_GYRO_RADPS).all(axis=1)
+    if not ok.all():
+        skipped.skip(stream, "rows beyond any IMU's range", int(np.count_nonzero(~ok)))
+    return ok
 
 
 def _line_of_row(path: Path, row: int) -> int:
@@ -554,6 +573,7 @@ class KittiRecording(Recording):
             self.imu_noise = kitti_imu_noise(meta)
             self.imu_metadata = meta
         imu = _loadtxt(p / SHARED_IMU, "IMU", 8, self.skipped, SHARED_IMU, skiprows=1)  # time dt ax ay az wx wy wz
+        imu = imu[_imu_in_range(imu[:, 2:5], imu[:, 5:8], self.skipped, SHARED_IMU)]
         if self._want("imu"):
             t = np.rint(imu[:, 0] * 1e9).astype(np.int64)
             self._add_imu(SHARED_IMU, t, imu[:, 2:5].copy(), imu[:, 5:8].copy())
@@ -725,6 +745,7 @@ class KittiRecording(Recording):
             from hw.bag_writer import quat_wxyz_from_rotation
 
             i = self._oxts_rows("oxts", in_seq, parsed, rows, [3, 4, 5, 11, 12, 13, 17, 18, 19], geo=False)
+            i = i[_imu_in_range(rows[i, 11:14], rows[i, 17:20], self.skipped, "oxts")]
             q = np.array([quat_wxyz_from_rotation(r) for r in R[i]])
             self._add_imu("oxts", t[i], rows[i, 11:14], rows[i, 17:20], q)
         if self._want("gnss"):

@@ -97,6 +97,12 @@ def check_transform(name: str, T, atol: float = 1e-6) -> np.ndarray:
     return arr
 
 
+# Beyond any IMU a drone carries (MEMS and tactical units top out at 16-50 g and 2000-4000 deg/s): not a measurement.
+# Readers drop (count) a sample beyond them; the record itself does not refuse one (a simulation may want it).
+MAX_IMU_ACCEL_MPS2 = 100.0 * 9.80665
+MAX_IMU_GYRO_RADPS = 100.0
+
+
 @dataclass(frozen=True, slots=True)
 class ImuSample:
     """One inertial measurement in the IMU's own frame.

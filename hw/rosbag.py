@@ -53,7 +53,16 @@ import numpy as np
 from hw.errors import DecodeError, ReaderError, RecordError
 from hw.pointcloud2 import decode_cloud
 from hw.recording import Recording, StreamInfo, merge_in_time
-from hw.records import CameraFrame, GnssFix, GnssStatus, ImuSample, PoseStamped, Record
+from hw.records import (
+    MAX_IMU_ACCEL_MPS2,
+    MAX_IMU_GYRO_RADPS,
+    CameraFrame,
+    GnssFix,
+    GnssStatus,
+    ImuSample,
+    PoseStamped,
+    Record,
+)
 
 __all__ = ["JsonMessage", "RosbagRecording", "VELODYNE_MSG_DEFS", "register_custom_types"]
 
@@ -109,11 +118,6 @@ def _stamp_ns(header) -> int:
     if not 0 <= ns < 1_000_000_000:  # a damaged field would shift the stamp by seconds, silently
         raise DecodeError(f"header stamp nanoseconds {ns} not in [0, 1e9)")
     return int(header.stamp.sec) * 1_000_000_000 + ns
-
-
-# Beyond any IMU a drone carries (MEMS and tactical units top out at 16-50 g and 2000-4000 deg/s): not a measurement.
-MAX_IMU_ACCEL_MPS2 = 100.0 * 9.80665
-MAX_IMU_GYRO_RADPS = 100.0
 
 
 def _quat_xyzw_to_wxyz(q) -> np.ndarray | None:

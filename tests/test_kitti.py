@@ -570,6 +570,27 @@ def test_raw_damaged_oxts_rows_are_counted_and_dropped_from_the_streams_that_use
         KittiRecording(drive)
 
 
+def test_imu_rows_beyond_any_imus_range_are_counted_and_dropped(tmp_path):
+    # before: an accelerometer value of 1e30 m/s^2 (or a gyro of 1e4 rad/s) was yielded as a sample, with nothing
+    # skipped, where a bag's IMU message with it is refused ("beyond any IMU's range")
+    d = _shared_folder(tmp_path / "k")
+    rows = [f"{1.0 + 0.01 * i:.2f} 0.01 0 0 9.8 0 0 0.1" for i in range(6)]
+    rows[2] = "1.02 0.01 1e30 0 9.8 0 0 0.1"
+    rows[4] = "1.04 0.01 0 0 9.8 0 -1e4 0.1"
+    (d / "KittiEquivBiasedImu.txt").write_text(IMU_HEAD + "\n".join(rows) + "\n")
+    with KittiRecording(d, kinds=["imu"], truth_t0_s=1.0) as rec:
+        imu = list(rec)
+        assert dict(rec.skipped) == {("KittiEquivBiasedImu.txt", "rows beyond any IMU's range"): 2}
+    assert [r.t_ns for r in imu] == [1_000_000_000, 1_010_000_000, 1_030_000_000, 1_050_000_000]
+    # the raw layout's oxts rows the same way (only the IMU stream loses the row)
+    drive = _raw_drive(tmp_path / "raw", n_scans=0)
+    _set_oxts(drive, 1, 12, "-3e5")
+    with KittiRecording(drive) as rec:
+        recs = list(rec)
+        assert dict(rec.skipped) == {("oxts", "rows beyond any IMU's range"): 1}
+    assert _kinds(recs) == {"ImuSample": 2, "GnssFix": 3, "PoseStamped": 3}
+
+
 def test_raw_oxts_stamps_out_of_sequence_are_counted_and_dropped(tmp_path):
     """Before: one oxts stamp set 60 s back was sorted to the front: 'over 60.100 s', nothing skipped."""
     step = 100_000_000
