@@ -37,6 +37,7 @@ unpublished origin: it is turned into WGS-84 with ``pymap3d.enu2geodetic`` aroun
 from __future__ import annotations
 
 import datetime as _dt
+import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -177,8 +178,10 @@ def _loadtxt(path: Path, what: str, n_cols: int | None = None, skipped=None, str
     naming the line."""
     _need(path, what)
     try:
-        arr = np.loadtxt(path, dtype=np.float64, ndmin=2, **kw)
-        if (n_cols is None or arr.shape[1] == n_cols) and np.isfinite(arr).all():
+        with warnings.catch_warnings():  # "input contained no data": the slow path below says so in one line
+            warnings.simplefilter("ignore", UserWarning)
+            arr = np.loadtxt(path, dtype=np.float64, ndmin=2, **kw)
+        if arr.size and (n_cols is None or arr.shape[1] == n_cols) and np.isfinite(arr).all():
             return arr
     except ValueError:
         pass
@@ -197,13 +200,15 @@ def _loadtxt(path: Path, what: str, n_cols: int | None = None, skipped=None, str
             width = len(row)
         if row is None or len(row) != width or not all(np.isfinite(row)):
             if skipped is None:
-                bad = "has a non-finite value" if row is not None and len(row) == width else f"is not {width} numbers"
+                bad = ("has a non-finite value" if row is not None and len(row) == width
+                       else f"is not {width} numbers" if width else "is not a row of numbers")
                 raise ReaderError(f"{path}: cannot parse {what}: line {no} {bad}: {line[:60]!r}")
             skipped.skip(stream, "malformed rows")
             continue
         rows.append(row)
     if not rows:
-        raise ReaderError(f"{path}: cannot parse {what}: no row of {width} numbers")
+        empty = "" if any(ln.strip() for ln in lines[skip:]) else " (the file has no data lines)"
+        raise ReaderError(f"{path}: cannot parse {what}: no row of {f'{width} ' if width else ''}numbers{empty}")
     return np.asarray(rows, dtype=np.float64)
 
 

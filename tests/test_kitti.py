@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -356,6 +357,24 @@ def test_nan_in_poses_or_times_is_an_error_naming_the_line(tmp_path):
         KittiRecording(d, truth_t0_s=1.0)
     _set_line(d / "KITTI_00_gt_times_evo.txt", 2, "inf")
     with pytest.raises(ReaderError, match="line 2 has a non-finite value: 'inf'"):
+        KittiRecording(d, truth_t0_s=1.0)
+
+
+@pytest.mark.parametrize("name", ["KittiEquivBiasedImu.txt", "KITTI_00_gt_poses_evo.txt", "KITTI_00_gt_times_evo.txt"])
+def test_an_empty_table_is_one_error_saying_so_without_numpy_warnings(tmp_path, name):
+    # before: NumPy's "loadtxt: input contained no data" warning (two more lines on the CLI's stderr), then for the
+    # IMU "no row of 8 numbers", for the poses "expected 12 numbers (3x4 row-major) per pose, got 1", for the times
+    # "4 poses but KITTI_00_gt_times_evo.txt has 0 times" (the empty file not named as the cause)
+    d = _shared_folder(tmp_path / "k")
+    (d / name).write_text("Time dt accelX accelY accelZ omegaX omegaY omegaZ\n" if name.startswith("KittiE") else "")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ReaderError) as ei:
+            KittiRecording(d, truth_t0_s=1.0)
+    assert str(ei.value).startswith(f"{d / name}: cannot parse ")
+    assert str(ei.value).endswith("numbers (the file has no data lines)")
+    (d / name).write_text("time\nabc\n" if name.startswith("KittiE") else "abc\n")
+    with pytest.raises(ReaderError, match=f"{name}: cannot parse .*(line 1 is not a row of numbers: .abc.|no row of 8 numbers)$"):
         KittiRecording(d, truth_t0_s=1.0)
 
 
