@@ -184,9 +184,16 @@ class SaaConfig(StrictConfig):
                 if sec.rig != rig_obj:
                     raise ValueError(f"{name}.rig differs from the top-level rig: give the rig once, at the top")
                 continue
+            if not isinstance(sec, dict):
+                continue  # the section's own validation names it: "nav: Input should be a valid dictionary ..."
             sec = dict(sec)
-            if "rig" in sec and RigConfig.model_validate(sec["rig"]) != rig_obj:
-                raise ValueError(f"{name}.rig differs from the top-level rig: give the rig once, at the top")
+            if "rig" in sec:
+                try:
+                    sec_rig = RigConfig.model_validate(sec["rig"])
+                except ValidationError:
+                    continue  # reported by the section's own validation, under "nav.rig."
+                if sec_rig != rig_obj:
+                    raise ValueError(f"{name}.rig differs from the top-level rig: give the rig once, at the top")
             sec["rig"] = rig_obj
             data[name] = sec
         return data

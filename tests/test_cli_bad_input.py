@@ -696,6 +696,23 @@ def test_configs_refuse_non_finite_floats(tmp_path, monkeypatch, capsys):
         TrackerConfig(max_innovation_m=math.nan)
 
 
+def test_a_nav_section_that_is_no_mapping_is_named_not_a_traceback(tmp_path, monkeypatch, capsys):
+    # before: "nav: 5" and "nav: [1, 2]" ended in a TypeError traceback from dict(5) in the rig merge, "nav: abc" in
+    # "(root): dictionary update sequence element #0 has length 1; 2 is required"; a bad nav.rig was reported as
+    # "(root): ..." or "bogus: ..." without the section
+    p = tmp_path / "c.yaml"
+    for text in ("nav: 5\n", "nav: [1, 2]\n", "nav: abc\n", "nav: [[a, 1]]\n"):
+        assert _show_error(monkeypatch, capsys, p, text) == (
+            f"saa: error: {p}: invalid configuration: nav: Input should be a valid dictionary or instance of NavConfig"
+        ), text
+    assert _show_error(monkeypatch, capsys, p, "nav: {rig: 5}\n").endswith(
+        "invalid configuration: nav.rig: Input should be a valid dictionary or instance of RigConfig")
+    assert _show_error(monkeypatch, capsys, p, "nav: {rig: {bogus: 1}}\n").endswith(
+        "invalid configuration: nav.rig.bogus: Extra inputs are not permitted")
+    assert _show_error(monkeypatch, capsys, p, "nav: {rig: {body_from_lidar: {xyz_m: [0, 0, 0.5]}}}\n").endswith(
+        "nav.rig differs from the top-level rig: give the rig once, at the top")
+
+
 def test_config_yaml_refuses_duplicate_keys_and_names_a_directory(tmp_path, monkeypatch, capsys):
     from hw.config_base import load_yaml
 
