@@ -74,7 +74,10 @@ def saa_eval(
                       f"and encounters sections; {', '.join(others)} checked, not used[/dim]")
     else:
         gcfg = GuidanceConfig.from_mapping(raw.get("guidance"), where=f"{config or 'defaults'}: guidance")
-    ecfg_raw = dict(raw.get("encounters") or {})
+    section = raw.get("encounters") or {}
+    if not isinstance(section, dict):  # in the words config show gives for it
+        raise ConfigError(f"{config}: encounters: Input should be a valid dictionary or instance of EncounterConfig")
+    ecfg_raw = dict(section)
     if tracker is not None:
         ecfg_raw["tracker"] = tracker
     if sensing is not None:

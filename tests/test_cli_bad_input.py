@@ -832,6 +832,17 @@ def test_one_root_config_file_drives_config_show_and_saa_eval(tmp_path, monkeypa
         "(3.0, 1.0)")
 
 
+def test_saa_eval_encounters_section_that_is_no_mapping_is_one_line(tmp_path, monkeypatch, capsys):
+    # before: a TypeError traceback from dict(5) / dict([1]), after the guidance section had been checked
+    cfg = tmp_path / "c.yaml"
+    for text in ("encounters: 5\n", "encounters: [1]\n", "guidance: {}\nencounters: abc\n"):
+        cfg.write_text(text)
+        assert one_error(monkeypatch, capsys, "saa-eval", "--encounters", "1", "--config", cfg, "--out",
+                         tmp_path / "run") == (
+            f"saa: error: {cfg}: encounters: Input should be a valid dictionary or instance of EncounterConfig"), text
+    assert not (tmp_path / "run").exists()
+
+
 def test_damaged_png_is_one_line_without_libpng_chatter(tmp_path, capfd):
     import cv2
 
