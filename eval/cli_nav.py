@@ -64,6 +64,14 @@ def umeyama_ate(est_xyz: np.ndarray, ref_xyz: np.ndarray) -> tuple[float, str]:
     return float(np.sqrt(np.mean(np.sum((est_xyz @ al.R.T + al.t - ref_xyz) ** 2, axis=1)))), ""
 
 
+def _recording_skips(rec) -> str:
+    """What the reader skipped (damaged messages, stamps off their neighbours, ...), with its example when it keeps
+    one: the localizer's own skip count does not include it, so a run on a damaged recording would not say so."""
+    line = f"skipped in the recording: {rec.skipped.summary()}"
+    example = getattr(rec, "last_error", None) or next(iter(getattr(rec, "errors", None) or ()), None)
+    return line + (f" (e.g. {example})" if rec.skipped and example else "")
+
+
 def _ate_against(truth_t: np.ndarray, truth_p: np.ndarray, states) -> tuple[float, str]:
     """ATE of the states against truth positions interpolated at their times (states outside the truth dropped),
     and "" ; NaN and the reason when it cannot be computed."""
@@ -134,6 +142,7 @@ def localize(
         _write_tum(imu_out, imus, "--imu-out")
     health = Counter(s.health.value for s in scans)
     console.print(f"{len(scans)} scan states -> {out} ({wall:.1f} s wall); health: {dict(health)}")
+    console.print(_recording_skips(rec))
     console.print(f"skipped: {loc.skipped.summary()}; re-initialisations: {loc.reinitializations}")
     never = mode == "fused" and scans and health["initializing"] == len(scans)
     if never:
@@ -252,6 +261,7 @@ def bench_nav(
         if why:
             console.print(f"ATE of {name} not computed: {why}")
     console.print(f"fused median latency {f[0]:.2f} ms per scan (target <= 20 ms per VLP-16 scan)")
+    console.print(_recording_skips(rec))
     console.print(f"skipped (fused): {locs['fused'].skipped.summary()}")
     del locs, states
 

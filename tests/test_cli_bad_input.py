@@ -435,6 +435,28 @@ def test_localize_kitti_start_without_imu_says_so(shared_data, tmp_path, monkeyp
     )
 
 
+def test_localize_and_bench_nav_report_what_the_reader_skipped(shared_data, tmp_path, monkeypatch, capsys):
+    # before: only the localizer's own skips were printed, so a run on a damaged recording (a scan cut short here;
+    # 9 mcap chunks with a bad checksum and 1083 messages in them, or 1619 sqlite pages lost) did not say so
+    kitti = shared_data / "kitti00"
+    if not (kitti / "velodyne_first10").is_dir():
+        pytest.skip("shared data: kitti00 not present")
+    k = tmp_path / "kitti"
+    (k / "velodyne_first10").mkdir(parents=True)
+    for f in kitti.glob("*.txt"):
+        (k / f.name).symlink_to(f)
+    for i, s in enumerate(sorted((kitti / "velodyne_first10").glob("*.bin"))[:4]):
+        data = s.read_bytes()
+        (k / "velodyne_first10" / s.name).write_bytes(data if i != 2 else data[: len(data) // 2 + 3])
+    want = "skipped in the recording: velodyne_first10: 1 truncated .bin scans (size not a multiple of 16 bytes)"
+    code, out, err = run_saa(monkeypatch, capsys, "localize", k, "--out", tmp_path / "k.tum", "--mode", "lidar_only")
+    assert code == 0, err
+    assert want in " ".join(out.split()) and len((tmp_path / "k.tum").read_text().splitlines()) == 3
+    code, out, err = run_saa(monkeypatch, capsys, "bench", "nav", k, "--memory-minutes", "0")
+    assert code == 0, err
+    assert want in " ".join(out.split())
+
+
 # ---------------------------------------------------------------------------------------------- perception
 def test_project_lidar_and_calib_options(tmp_path, monkeypatch, capsys):
     f = tmp_path / "x"
