@@ -253,10 +253,19 @@ def bench_nav(
         )
     console.print(table)
     f, k = res["fused"], res["kiss_icp_only"]
+
+    def ratio(a: float, b: float) -> float:  # NaN, not a ZeroDivisionError, when a side gave no scan state
+        return a / b if b != 0 and np.isfinite(b) else float("nan")
+
     console.print(
-        f"ratio fused / KISS-ICP-only: median latency {f[0] / k[0]:.3f} (target <= 1.25), p95 {f[1] / k[1]:.3f}, "
-        f"processing time per scan {k[2] / f[2]:.3f}; ATE {f[3] / k[3]:.3f} (target <= 0.6)"
+        f"ratio fused / KISS-ICP-only: median latency {ratio(f[0], k[0]):.3f} (target <= 1.25), "
+        f"p95 {ratio(f[1], k[1]):.3f}, processing time per scan {ratio(k[2], f[2]):.3f}; "
+        f"ATE {ratio(f[3], k[3]):.3f} (target <= 0.6)"
     )
+    for name in locs:
+        if not states[name]:
+            console.print(f"[yellow]warning[/yellow] {name} gave no scan state in {n_scans} scans (still "
+                          f"initialising: {locs[name].skipped.summary()}); its ratios are nan")
     for name, why in ate_why.items():
         if why:
             console.print(f"ATE of {name} not computed: {why}")

@@ -350,6 +350,18 @@ def test_bench_nav_prints_both_modes_their_ratios_and_the_memory_run(sim_bag):
     assert "peak growth" in out and "map trims to the point budget 0 (budget 350000 points)" in out
 
 
+def test_bench_nav_on_fewer_scans_than_the_fused_start_needs_is_no_traceback(sim_bag):
+    # before: --max-scans 5 (the fused localizer's static start window) ended in a ZeroDivisionError traceback from
+    # the throughput ratio, the fused side having given no scan state
+    r = saa("bench", "nav", sim_bag, "--max-scans", "5", "--memory-minutes", "0")
+    assert r.returncode == 0, r.stderr
+    assert "Traceback" not in r.stderr
+    out = " ".join(r.stdout.split())
+    assert "processing time per scan nan; ATE nan (target <= 0.6)" in out
+    assert "warning fused gave no scan state in 5 scans (still initialising: lidar: 5 scans before the static " \
+        "window completed); its ratios are nan" in out
+
+
 def test_bench_nav_ate_says_why_it_is_not_a_number():
     # before: a short straight recording printed "ATE nan" with no reason
     from types import SimpleNamespace
