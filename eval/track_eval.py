@@ -124,7 +124,8 @@ def _track_number(text: str, conv, path: Path, line_no: int, col: str):
 def read_track_csv(path: Path, skipped: SkipCounter | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(t_ns (N,) int64 sorted, positions (N, 3) m) from a motion-capture CSV with columns secs,nsecs,x,y,z.
 
-    A field that is not a number, a NaN/inf position or an ``nsecs`` outside 0..999999999 is an error naming the
+    A row whose field count is not the header's (cut short, or two rows run together where a line break was lost),
+    a field that is not a number, a NaN/inf position or an ``nsecs`` outside 0..999999999 is an error naming the
     line and column. Damaged stamps are counted in ``skipped`` (stream: the file name) and left out: a stamp thrown
     more than ``STAMP_JUMP_S`` off the stream, told by the samples after it in file order
     (:func:`hw.recording.drop_stamp_glitches`), and a lone first or last sample beyond a hole longer than
@@ -153,12 +154,11 @@ def read_track_csv(path: Path, skipped: SkipCounter | None = None) -> tuple[np.n
         for line_no, row in enumerate(reader, start=2):
             if not row:
                 continue
-            try:
-                vals = [row[i] for i in idx]
-            except IndexError:
+            if len(row) != len(header):  # one cut short, or two run together where a line break was lost
                 raise TrackFileError(
                     f"track file {path}, line {line_no}: {len(row)} fields, header has {len(header)}"
-                ) from None
+                )
+            vals = [row[i] for i in idx]
             secs = _track_number(vals[0], int, path, line_no, "secs")
             nsecs = _track_number(vals[1], int, path, line_no, "nsecs")
             if not 0 <= nsecs < 1_000_000_000:

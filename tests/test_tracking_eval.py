@@ -184,6 +184,21 @@ def test_bad_fields_name_the_line_and_column(tmp_path):
             te.read_track_csv(p)
 
 
+def test_a_row_of_more_fields_than_the_header_names_the_line(tmp_path):
+    # before: only a row of fewer fields was refused; one of more was read from its first fields, so two rows run
+    # together where a line break was lost gave one sample (its z with the next row's first field glued on) and
+    # lost the other without a word
+    t = np.arange(0, 1, 0.01)
+    p = _write_track(tmp_path / "m.csv", t + 100.0, _figure_eight(t))
+    lines = p.read_text().splitlines()
+    p.write_text("\n".join(lines[:11] + [lines[11] + lines[12]] + lines[13:]) + "\n")
+    with pytest.raises(te.TrackFileError, match=r"m.csv, line 12: 11 fields, header has 6$"):
+        te.read_track_csv(p)
+    p.write_text("\n".join(lines[:11] + [lines[11] + ",7"] + lines[12:]) + "\n")
+    with pytest.raises(te.TrackFileError, match=r"m.csv, line 12: 7 fields, header has 6$"):
+        te.read_track_csv(p)
+
+
 def test_a_stamp_far_off_its_neighbours_is_skipped_and_counted(tmp_path):
     # before: a row 100000 s ahead sorted last and the 10 Hz grid covered 100000 s (the run never ended); a row
     # 1000 s behind sorted first (a 1000 s grid) and nothing was reported
