@@ -117,7 +117,8 @@ def _track_number(text: str, conv, path: Path, line_no: int, col: str):
     try:
         return conv(text)
     except ValueError:
-        what = "empty" if not text.strip() else f"{text!r} is not {'an integer' if conv is int else 'a number'}"
+        shown = repr(text) if len(text) <= 40 else f"{text[:40]!r}... ({len(text)} characters)"  # a zeroed region
+        what = "empty" if not text.strip() else f"{shown} is not {'an integer' if conv is int else 'a number'}"
         raise TrackFileError(f"track file {path}, line {line_no}, column {col}: {what}") from None
 
 

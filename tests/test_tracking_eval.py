@@ -178,6 +178,8 @@ def test_bad_fields_name_the_line_and_column(tmp_path):
         ("secs", "12a", r"line 12, column secs: '12a' is not an integer$"),
         ("nsecs", "1999999999", r"line 12, column nsecs: 1999999999 is outside 0..999999999$"),  # before: accepted
         ("nsecs", "-5", r"line 12, column nsecs: -5 is outside 0..999999999$"),
+        # before: the whole field repeated in the message (8 kB on one line for a 2 kB zero-filled region)
+        ("x", "1.5" + "\0" * 2000, r"line 12, column x: '1.5\\x00.*\\x00'\.\.\. \(2003 characters\) is not a number$"),
     ):
         p = _edit_row(_write_track(tmp_path / "b.csv", t + 100.0, _figure_eight(t)), 10, col, value)
         with pytest.raises(te.TrackFileError, match=r"b.csv, " + msg):
