@@ -242,10 +242,27 @@ def _field(doc, path: list[str], where: str):
     return cur
 
 
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
+    """A JSON object that names a key twice is refused: json keeps the last one silently (a hand edit that added
+    ``img_dist_w`` again would change the camera without a word), as the YAML configs refuse it."""
+    out: dict = {}
+    for k, v in pairs:
+        if k in out:
+            raise _DuplicateKey(f"duplicate key {k!r} in one object")
+        out[k] = v
+    return out
+
+
 def _load_json(path) -> tuple[Path, dict]:
     p = _exists(path)
     try:
-        doc = json.loads(p.read_text())
+        doc = json.loads(p.read_text(), object_pairs_hook=_unique_keys)
+    except _DuplicateKey as err:
+        raise ReaderError(f"{p}: {err}") from err
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ReaderError(f"{p}: not valid JSON: {err}") from err
     if not isinstance(doc, dict) or len(doc) != 1:

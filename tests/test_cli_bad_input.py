@@ -531,6 +531,25 @@ def test_intrinsics_fields_are_plain_and_checked(tmp_path):
         read_intrinsics_fields(y)
 
 
+def test_calibration_json_that_names_a_key_twice_is_refused(tmp_path):
+    # before: json kept the last value silently (the camera became 640 px wide, the extrinsic another one)
+    from hw.camera_files import read_extrinsic_json, read_intrinsics_json
+    from hw.errors import ReaderError
+
+    k = tmp_path / "cam-intrinsic.json"
+    k.write_text('{"cam": {"param": {"img_dist_w": 1920, "img_dist_h": 1080, "img_dist_w": 640, '
+                 '"cam_K": {"data": [[1000, 0, 960], [0, 1000, 540], [0, 0, 1]]}, "cam_dist": {"data": [[0, 0, 0, 0]]}}}}')
+    with pytest.raises(ReaderError, match=r"cam-intrinsic.json: duplicate key 'img_dist_w' in one object$"):
+        read_intrinsics_json(k)
+    k.write_text(k.read_text().replace(', "img_dist_w": 640', ""))
+    assert read_intrinsics_json(k).width_px == 1920
+    e = tmp_path / "l-to-c-extrinsic.json"
+    eye = "[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]"
+    e.write_text(f'{{"x": {{"param": {{"sensor_calib": {{"data": {eye}}}}}}}, "x": {{}}}}')
+    with pytest.raises(ReaderError, match=r"l-to-c-extrinsic.json: duplicate key 'x' in one object$"):
+        read_extrinsic_json(e)
+
+
 def test_config_files_helpers(tmp_path):
     from pydantic import BaseModel, Field
 
