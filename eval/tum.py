@@ -32,20 +32,25 @@ def read_tum(path: str | Path, name: str = "") -> Trajectory:
     if not p.exists():
         raise FileNotFoundError(f"TUM file not found: {p}")
     t_ns, rows = [], []
-    with open(p) as fh:
-        for lineno, line in enumerate(fh, 1):
-            line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = line.split()
-            if len(parts) != 8:
-                raise ReaderError(f"{p}:{lineno}: expected 8 columns 'timestamp tx ty tz qx qy qz qw', got {len(parts)}")
-            whole, _, frac = parts[0].partition(".")
-            try:
-                t_ns.append(int(whole) * 1_000_000_000 + int((frac + "000000000")[:9]))
-                rows.append([float(v) for v in parts[1:]])
-            except ValueError as err:
-                raise ReaderError(f"{p}:{lineno}: not a number: {err}") from err
+    data = p.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data.count(b"\n", 0, err.start) + 1
+        raise ReaderError(f"{p}:{line}: not a TUM text file (byte {err.start} is not UTF-8)") from None
+    for lineno, line in enumerate(text.split("\n"), 1):  # numbered as an editor does (not splitlines)
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 8:
+            raise ReaderError(f"{p}:{lineno}: expected 8 columns 'timestamp tx ty tz qx qy qz qw', got {len(parts)}")
+        whole, _, frac = parts[0].partition(".")
+        try:
+            t_ns.append(int(whole) * 1_000_000_000 + int((frac + "000000000")[:9]))
+            rows.append([float(v) for v in parts[1:]])
+        except ValueError as err:
+            raise ReaderError(f"{p}:{lineno}: not a number: {err}") from err
     if not rows:
         raise ReaderError(f"{p}: no poses")
     a = np.array(rows)

@@ -131,6 +131,16 @@ def test_bad_tum_file_names_the_line(tmp_path):
         read_tum(f)
 
 
+def test_binary_tum_file_is_one_error_naming_the_byte(tmp_path):
+    # before: a UnicodeDecodeError traceback from eval-traj --estimate on a file that is not text
+    from hw.errors import ReaderError
+
+    f = tmp_path / "png.tum"
+    f.write_bytes(b"0.0 0 0 0 0 0 0 1\n\x89PNG\r\n\x1a\n" + bytes(32))
+    with pytest.raises(ReaderError, match=r"png.tum:2: not a TUM text file \(byte 18 is not UTF-8\)$"):
+        read_tum(f)
+
+
 def test_metrics_agree_with_evo(tmp_path):
     evo_main = pytest.importorskip("evo.main_ape")
     from evo.core import metrics, sync
