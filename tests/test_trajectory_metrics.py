@@ -131,6 +131,29 @@ def test_bad_tum_file_names_the_line(tmp_path):
         read_tum(f)
 
 
+def test_tum_stamps_in_exponent_form_or_negative_are_read_exactly(tmp_path):
+    # before: NumPy's savetxt stamps ('1.403636580013555527e+09') were refused ("invalid literal for int() with base
+    # 10: '403636580013555527e+09'"), '-1.5' was read as -0.5 s, and -0.5 s was written as '-1.500000000'
+    from hw.errors import ReaderError
+
+    f = tmp_path / "np.tum"
+    np.savetxt(f, [[1403636580.013555527, 1, 2, 3, 0, 0, 0, 1], [1403636580.113555527, 1, 2, 3, 0, 0, 0, 1]])
+    assert f.read_text().split()[::8] == ["1.403636580013555527e+09", "1.403636580113555431e+09"]
+    assert read_tum(f).t_ns.tolist() == [1403636580013555527, 1403636580113555431]
+    f.write_text("-1.5 0 0 0 0 0 0 1\n-0.000000001 0 0 0 0 0 0 1\n+2 0 0 0 0 0 0 1\n")
+    assert read_tum(f).t_ns.tolist() == [-1_500_000_000, -1, 2_000_000_000]
+    est = Trajectory(np.array([-1_500_000_000, -500_000_000, -1, 0, 7]), np.zeros((5, 3)), np.tile([1.0, 0, 0, 0], (5, 1)))
+    write_tum(tmp_path / "n.tum", est)
+    assert (tmp_path / "n.tum").read_text().split()[::8] == ["-1.500000000", "-0.500000000", "-0.000000001",
+                                                            "0.000000000", "0.000000007"]
+    assert np.array_equal(read_tum(tmp_path / "n.tum").t_ns, est.t_ns)
+    for bad, why in (("1e400", "is out of the int64 nanosecond range"), ("nan", "is not finite"),
+                     ("1,5", "is not a number")):
+        f.write_text(f"{bad} 0 0 0 0 0 0 1\n")
+        with pytest.raises(ReaderError, match=f"np.tum:1: timestamp '{bad}' {why}$"):
+            read_tum(f)
+
+
 def test_binary_tum_file_is_one_error_naming_the_byte(tmp_path):
     # before: a UnicodeDecodeError traceback from eval-traj --estimate on a file that is not text
     from hw.errors import ReaderError
