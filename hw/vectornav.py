@@ -856,20 +856,29 @@ class VectorNavRecording(Recording):
     def _binary_records(self, skipped: SkipCounter) -> Iterator[tuple[str, Record]]:
         parser = VnBinaryParser()
         name = self.path.name
+        counted = {"crc_errors": 0, "bad_values": 0, "bytes_skipped": 0}
+        reasons = {"crc_errors": "frames with a bad CRC", "bad_values": "frames with non-finite values",
+                   "bytes_skipped": "bytes skipped resynchronising"}
+
+        def count() -> None:
+            # as the file is read, not at its end: a reader left early (replay --duration, a consumer that stops)
+            # still says what it skipped in what it read
+            for attr, done in counted.items():
+                if (n := getattr(parser, attr) - done) > 0:
+                    skipped.skip(name, reasons[attr], n)
+                    counted[attr] += n
+
         with self.path.open("rb") as f:
-            while chunk := f.read(1 << 16):
-                for pkt in parser.feed(chunk):
+            while chunk := f.read(4096):  # about a second of 200 Hz IMU packets: counts follow the read closely
+                packets = parser.feed(chunk)
+                count()
+                for pkt in packets:
                     try:
                         yield from packet_to_records(pkt, self.imu_source, skipped)
                     except (DecodeError, ValueError) as err:
                         skipped.skip(name, "packets with invalid values")
                         self.errors.append(f"{self.path}: byte {pkt.offset}: {err}")
-        if parser.crc_errors:
-            skipped.skip(name, "frames with a bad CRC", parser.crc_errors)
-        if parser.bad_values:
-            skipped.skip(name, "frames with non-finite values", parser.bad_values)
-        if parser.bytes_skipped:
-            skipped.skip(name, "bytes skipped resynchronising", parser.bytes_skipped)
+        count()
         if parser.pending_bytes:
             skipped.skip(name, f"truncated frame at the end (byte {parser.pending_offset})")
         self.errors.extend(f"{self.path}: {e}" for e in parser.errors)

@@ -324,6 +324,24 @@ def test_truncated_and_corrupt_vnbin_files(tmp_path):
         list(VectorNavRecording(junk))
 
 
+def test_vnbin_skips_are_counted_as_the_file_is_read_not_at_its_end(tmp_path):
+    # before: CRC errors, resynchronisation and non-finite frames were added to ``skipped`` only after the last
+    # packet, so a reader left early (saa replay --duration 2 of a damaged file) said "skipped: nothing skipped"
+    import itertools
+
+    n = len(_imu_packet(0))
+    data = bytearray(b"".join(_imu_packet(i * 5_000_000) for i in range(1, 2001)))  # 10 s at 200 Hz
+    data[2 * n + 12] ^= 0x55
+    (tmp_path / "f.vnbin").write_bytes(bytes(data))
+    with VectorNavRecording(tmp_path / "f.vnbin") as rec:
+        first = list(itertools.islice(iter(rec), 20))
+        assert len(first) == 20
+        assert rec.skipped == {("f.vnbin", "frames with a bad CRC"): 1, ("f.vnbin", "bytes skipped resynchronising"): n}
+    with VectorNavRecording(tmp_path / "f.vnbin") as rec:  # read whole: counted once
+        assert len(list(rec)) == 1999
+        assert rec.skipped == {("f.vnbin", "frames with a bad CRC"): 1, ("f.vnbin", "bytes skipped resynchronising"): n}
+
+
 # --------------------------------------------------------------------------------------------------------------
 # ASCII
 
