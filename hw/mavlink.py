@@ -524,10 +524,14 @@ def read_tlog(path: str | Path, types: list[str] | None = None, skipped: SkipCou
     conn.scan_timestamp = scan_timestamp
 
     def messages() -> Iterator[TlogMessage]:
+        end = 0  # the file offset after the last message (or damage) pymavlink framed
         while True:
             msg = conn.recv_match()  # every type: damage is counted, and the types present known, whatever is asked
             if msg is None:
+                if 0 < end < size:  # a log cut short inside its last record (a logger killed, a copy cut off)
+                    skipped.skip("tlog", f"truncated record at the end (byte {end}, {size - end} bytes)")
                 return
+            end = conn.f.tell()
             kind = msg.get_type()
             if kind == "BAD_DATA":
                 skipped.skip("tlog", "bad checksum or framing")

@@ -176,6 +176,23 @@ def _write_tlog(path, stamps_s, junk_after=None):
     return path
 
 
+def test_tlog_cut_short_inside_its_last_record_is_counted(tmp_path):
+    # before: the bytes of a last record cut short were dropped with "nothing skipped" (pymavlink stops quietly)
+    from hw.recording import SkipCounter
+
+    log = _write_tlog(tmp_path / "x.tlog", [1.7e9 + 0.1 * k for k in range(10)])
+    data = log.read_bytes()
+    per = len(data) // 10
+    for cut in (3, 8 + 5, per - 1):  # inside the stamp, the header, the checksum of the last record
+        log.write_bytes(data[: len(data) - cut])
+        sk = SkipCounter()
+        assert len(list(read_tlog(log, skipped=sk))) == 9
+        assert sk == {("tlog", f"truncated record at the end (byte {9 * per}, {per - cut} bytes)"): 1}, cut
+    log.write_bytes(data)
+    sk = SkipCounter()
+    assert len(list(read_tlog(log, skipped=sk))) == 10 and not sk
+
+
 def test_tlog_reader_counts_damage_and_keeps_its_stamps_in_order(tmp_path):
     from hw.errors import ReaderError
     from hw.recording import SkipCounter
