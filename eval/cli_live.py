@@ -94,19 +94,23 @@ def replay(
     """Stream a recording in real time: LIDAR packets as UDP to 127.0.0.1, VN-200 binary over a pseudo-terminal."""
     from rich.console import Console
 
+    from eval.outputs import check_output_file, writing
     from eval.replay import LiveStreamer
 
     if not to_live:
         raise typer.BadParameter("only --to-live is supported: saa replay RECORDING --to-live")
     if not recording.exists():
         raise FileNotFoundError(f"recording not found: {recording}")
+    if device_file is not None:
+        check_output_file(device_file, "--device-file")  # before the pty and the sockets are opened
     con = Console(stderr=True)
     with LiveStreamer(recording, lidar_port=lidar_port, position_port=position_port, speed=speed,
                       max_duration_s=duration, start_delay_s=delay) as st:
         con.print(f"saa replay: LIDAR -> udp 127.0.0.1:{lidar_port} (position {position_port}); "
                   f"VN-200 -> {st.vn_device} (use it as vn200.port)")
         if device_file is not None:
-            device_file.write_text(st.vn_device or "")
+            with writing("--device-file", device_file):
+                device_file.write_text(st.vn_device or "")
         try:
             stats = st.run()
         except KeyboardInterrupt:

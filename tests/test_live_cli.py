@@ -259,6 +259,30 @@ def test_replay_options_are_checked_before_anything_is_sent(tmp_path, monkeypatc
     assert one_error(monkeypatch, capsys, "replay", rec, "--to-live", *args) == f"saa: error: {message}"
 
 
+def test_replay_device_file_is_checked_before_the_pty_and_a_write_error_names_it(tmp_path, monkeypatch, capsys):
+    # before: checked only after the pty and sockets were up (the banner printed first), and a full disk gave
+    # "saa: error: [Errno 28] No space left on device", naming no file
+    from tests.test_cli_bad_input import one_error, run_saa
+
+    rec = tmp_path / "r.pcap"
+    rec.write_bytes(b"")  # never opened: the option fails first
+    (tmp_path / "f").write_text("")
+    assert one_error(monkeypatch, capsys, "replay", rec, "--to-live", "--device-file", tmp_path / "f" / "dev") == (
+        f"saa: error: --device-file {tmp_path / 'f' / 'dev'}: {tmp_path / 'f'} is a file, not a folder")
+    assert one_error(monkeypatch, capsys, "replay", rec, "--to-live", "--device-file", tmp_path) == (
+        f"saa: error: --device-file {tmp_path}: is a directory, expected a file path")
+    if not Path("/dev/full").exists():
+        pytest.skip("no /dev/full on this system")
+    from hw.vectornav import encode_binary_packet
+
+    vn = tmp_path / "r.vnbin"
+    vn.write_bytes(b"".join(encode_binary_packet({"time.TimeStartup": k * 5_000_000, "imu.Accel": [0.0, 0.0, -9.8],
+                                                  "imu.AngularRate": [0.0, 0.0, 0.0]}) for k in range(1, 40)))
+    code, _, err = run_saa(monkeypatch, capsys, "replay", vn, "--to-live", "--duration", "0.05", "--device-file",
+                           "/dev/full")
+    assert code == 1 and err.splitlines()[-1] == "saa: error: --device-file /dev/full: cannot write: No space left on device"
+
+
 def test_a_tcp_autopilot_link_closed_and_back_is_an_event_each_way():
     import types
 
