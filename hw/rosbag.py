@@ -423,6 +423,15 @@ def _mcap_bad_chunks_skipped(on_bad):
         sm.msgsrc = orig
 
 
+def _zstd_error() -> type[Exception]:
+    """The zstd module's error class, from where rosbags takes zstd (Python 3.14's, else the backport)."""
+    try:
+        from compression import zstd
+    except ImportError:
+        from backports import zstd
+    return zstd.ZstdError
+
+
 class _Ros1BadChunks:
     """Damage in a ROS 1 bag that rosbags cannot read past, taken out of its index so that a new read (from the
     last stamp yielded) goes past it: a chunk whose bz2/lz4 data does not decompress (each chunk's decompressor is
@@ -688,6 +697,13 @@ class RosbagRecording(Recording):
         try:
             self._reader = AnyReader([storage], default_typestore=default)
             self._reader.open()
+        except (EOFError, _zstd_error()) as err:
+            # a file-compressed bag (compression_mode: file) is decompressed whole on opening. EOFError must not
+            # escape: click takes it for end of input at a prompt, and the CLI would say "saa: interrupted"
+            self.close()
+            what = "cut short" if isinstance(err, EOFError) else "damaged"
+            raise ReaderError(f"{self.path}: cannot open bag: its zstd-compressed storage file is {what} "
+                              f"({type(err).__name__}: {err})") from err
         except (AnyReaderError, OSError, KeyError, ValueError) as err:
             self.close()
             reason = " ".join(str(err).split())  # rosbags' YAML errors span lines: the CLI prints one

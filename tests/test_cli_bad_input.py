@@ -129,6 +129,44 @@ def test_info_bag_folder_with_metadata_of_the_wrong_shape_names_it(tmp_path, mon
     assert one_error(monkeypatch, capsys, "info", bag) == f"saa: error: {bag}: cannot open bag: metadata.yaml: {what}"
 
 
+def test_info_file_compressed_bag_cut_short_is_one_line_not_interrupted(tmp_path, monkeypatch, capsys):
+    # before: a zstd file-compressed bag cut short said "saa: interrupted" with exit code 130 (the decompressor's
+    # EOFError, which click takes for end of input at a prompt), and one whose data is no zstd a ZstdError traceback
+    import numpy as np
+    import yaml
+
+    from hw import ImuSample
+    from hw.bag_writer import BagWriter
+
+    try:  # where rosbags takes zstd from
+        from compression import zstd
+    except ImportError:
+        from backports import zstd
+    bag = tmp_path / "b"
+    with BagWriter(bag) as w:
+        for k in range(50):
+            w.write("/imu", ImuSample(1_700_000_000_000_000_000 + k * 5_000_000, np.zeros(3), np.zeros(3)))
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())
+    info = meta["rosbag2_bagfile_information"]
+    (storage,) = info["relative_file_paths"]
+    packed = zstd.compress((bag / storage).read_bytes())
+    (bag / storage).unlink()
+    info.update(compression_format="zstd", compression_mode="file", relative_file_paths=[storage + ".zstd"])
+    for f in info["files"]:
+        f["path"] = storage + ".zstd"
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    (bag / (storage + ".zstd")).write_bytes(packed)
+    code, out, err = run_saa(monkeypatch, capsys, "info", bag)
+    assert code == 0 and "imu: 50 over" in out, err
+    (bag / (storage + ".zstd")).write_bytes(packed[: len(packed) // 2])
+    assert one_error(monkeypatch, capsys, "info", bag) == (
+        f"saa: error: {bag}: cannot open bag: its zstd-compressed storage file is cut short (EOFError: Compressed "
+        "file ended before the end-of-stream marker was reached)")
+    (bag / (storage + ".zstd")).write_bytes(b"not zstd at all" * 10)
+    assert one_error(monkeypatch, capsys, "info", bag).startswith(
+        f"saa: error: {bag}: cannot open bag: its zstd-compressed storage file is damaged (ZstdError: ")
+
+
 def test_info_bag_lists_topics_it_does_not_read_and_what_metadata_gets_wrong(tmp_path, monkeypatch, capsys):
     import numpy as np
     import yaml
