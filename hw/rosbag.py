@@ -432,6 +432,42 @@ def _zstd_error() -> type[Exception]:
     return zstd.ZstdError
 
 
+class _NotDecompressed(bytes):
+    """The raw bytes of a message-compressed bag's message that do not decompress, with the decompressor's error."""
+
+    error = ""
+
+
+@contextlib.contextmanager
+def _undecompressable_messages_kept():
+    """While active, a ROS 2 bag compressed per message (compression_mode: message) yields a message whose zstd data
+    does not decompress as :class:`_NotDecompressed` instead of ending the whole read there (rosbags decompresses
+    inside its message generator, which an exception would end): the decoder counts it and the read goes on."""
+    from rosbags.rosbag2 import reader as r2
+
+    orig = r2.zstd
+    errors = (_zstd_error(), EOFError)
+
+    class Kept:
+        def __getattr__(self, name):
+            return getattr(orig, name)
+
+        @staticmethod
+        def decompress(data):
+            try:
+                return orig.decompress(data)
+            except errors as err:
+                out = _NotDecompressed(data)
+                out.error = f"{type(err).__name__}: {err}"
+                return out
+
+    r2.zstd = Kept()
+    try:
+        yield
+    finally:
+        r2.zstd = orig
+
+
 class _Ros1BadChunks:
     """Damage in a ROS 1 bag that rosbags cannot read past, taken out of its index so that a new read (from the
     last stamp yielded) goes past it: a chunk whose bz2/lz4 data does not decompress (each chunk's decompressor is
@@ -835,7 +871,7 @@ class RosbagRecording(Recording):
             if self._reader is None:  # closed under a live iterator: rosbags would fail as if the file were damaged
                 raise ReaderError(f"{self.path}: recording was closed while it was being read")
             try:
-                with _mcap_bad_chunks_skipped(bad_chunk):
+                with _mcap_bad_chunks_skipped(bad_chunk), _undecompressable_messages_kept():
                     conn, t_rec, raw = next(src)
             except StopIteration:
                 return
@@ -878,6 +914,10 @@ class RosbagRecording(Recording):
         for _, i, t_rec, raw, mtype in items:
             if self._reader is None:
                 raise ReaderError(f"{self.path}: recording was closed while it was being read")
+            if isinstance(raw, _NotDecompressed):
+                self.skipped.skip(topic, "messages that do not decompress (zstd)")
+                self.last_error = f"{topic} message #{i}: {raw.error}"
+                continue
             try:
                 msg = self._reader.deserialize(raw, mtype)
             except Exception as err:  # noqa: BLE001 - any serde failure is damage to this one message

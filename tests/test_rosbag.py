@@ -188,6 +188,47 @@ def test_ros1_neighbouring_chunks_that_do_not_decompress_are_all_skipped(tmp_pat
     assert got == [T0 + k * 10_000_000 for k in range(sum(per_chunk[:5]), 400)]
 
 
+def test_ros2_message_compressed_bag_with_one_message_that_does_not_decompress(tmp_path):
+    # before: "cannot read past topic /imu message #38 (39 messages read): ZstdError: ..." and the 60 good messages
+    # after the damaged one lost: rosbags decompresses inside its message generator, which the error ended
+    import sqlite3
+
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.writer import CompressionFormat, CompressionMode
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    bag = tmp_path / "z"
+    w = Writer(bag, version=8, storage_plugin=StoragePlugin.SQLITE3)
+    w.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)
+    w.open()
+    conn = w.add_connection("/imu", "sensor_msgs/msg/Imu", typestore=ts)
+    V = T["geometry_msgs/msg/Vector3"]
+    for k in range(100):
+        sec, ns = divmod(T0 + k * 5_000_000, 1_000_000_000)
+        msg = T["sensor_msgs/msg/Imu"](
+            header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=ns), frame_id="imu"),
+            orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0), orientation_covariance=np.zeros(9),
+            angular_velocity=V(x=0.0, y=0.0, z=0.0), angular_velocity_covariance=np.zeros(9),
+            linear_acceleration=V(x=0.0, y=0.0, z=9.8), linear_acceleration_covariance=np.zeros(9))
+        w.write(conn, T0 + k * 5_000_000, ts.serialize_cdr(msg, "sensor_msgs/msg/Imu"))
+    w.close()
+    with open_recording(bag) as rec:
+        assert len(list(rec)) == 100 and not rec.skipped
+    (db,) = bag.glob("*.db3")
+    con = sqlite3.connect(db)
+    data = con.execute("select data from messages where id = 40").fetchone()[0]
+    con.execute("update messages set data = ? where id = 40", (b"garbage" + data[7:],))
+    con.commit()
+    con.close()
+    with open_recording(bag) as rec:
+        got = [r.t_ns for r in rec]
+        assert rec.skipped == {("/imu", "messages that do not decompress (zstd)"): 1}
+        assert rec.last_error.startswith("/imu message #39: ZstdError: ")
+    assert got == [T0 + k * 5_000_000 for k in range(100) if k != 39]
+
+
 def test_ros1_message_record_that_does_not_parse_is_skipped(tmp_path):
     # An uncompressed chunk whose one message record is damaged: that message alone is lost.
     from rosbags.rosbag1 import Reader as Reader1
