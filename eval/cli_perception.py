@@ -343,10 +343,19 @@ def _city_scans(n: int, seed: int):
 
 def _kitti_scans(kitti: Path):
     """The 10 real KITTI scans with their ground-truth poses as T_world_velo (world = the first velodyne frame)."""
+    from hw.errors import ReaderError
+    from hw.kitti import read_kitti_bin, read_kitti_poses
     from hw.records import LidarScan
 
     vel = sorted((kitti / "velodyne_first10").glob("*.bin"))
-    gt = np.loadtxt(kitti / "KITTI_00_gt_poses_evo.txt")[: len(vel)]
+    if not vel:
+        raise ReaderError(f"{kitti / 'velodyne_first10'}: no .bin scans (the kitti00 folder's first 10 scans)")
+    poses = kitti / "KITTI_00_gt_poses_evo.txt"
+    if not poses.is_file():
+        raise FileNotFoundError(f"--kitti: {poses} not found")
+    gt = read_kitti_poses(poses)[: len(vel), :3].reshape(-1, 12)  # rotation-checked; errors name file and line
+    if gt.shape[0] < len(vel):
+        raise ReaderError(f"{poses}: {gt.shape[0]} poses for {len(vel)} scans in velodyne_first10")
     # Velodyne -> camera 0: the calibration's Tr when the file has it; the shared copy holds only P0..P3, so the
     # nominal axis permutation (velo x forward = cam z, y left = -cam x, z up = -cam y) stands in. Its ~0.3 m and
     # sub-degree differences from the true Tr move these 1 s of nearly straight driving by centimetres.
@@ -358,7 +367,9 @@ def _kitti_scans(kitti: Path):
                 tr = np.r_[np.array(line.split()[1:], float).reshape(3, 4), [[0, 0, 0, 1.0]]]
     out = []
     for k, f in enumerate(vel):
-        a = np.fromfile(f, dtype=np.float32).reshape(-1, 4)
+        a, _ = read_kitti_bin(f)  # a scan cut short is an error naming it; damaged points are left out
+        if a.shape[0] == 0:
+            raise ReaderError(f"{f}: no undamaged point in the scan")
         P = np.r_[gt[k].reshape(3, 4), [[0, 0, 0, 1.0]]]
         T = np.linalg.inv(tr) @ P @ tr
         U, _, Vt = np.linalg.svd(T[:3, :3])
@@ -371,7 +382,7 @@ def _kitti_scans(kitti: Path):
 
 
 def kitti_false_detections(
-    kitti: Path, cfg, confirm_scans: int, map_delay_scans: int = 1
+    kitti: Path, cfg, confirm_scans: int, map_delay_scans: int = 1, scans: list | None = None
 ) -> tuple[list[int], list[float], object]:
     """Detections per scan on the 10 real KITTI scans (a street, no drone), as the detector runs on the drone: with
     the static map the pipeline keeps (what the detector judged static in earlier scans, in world, one point per
@@ -389,7 +400,7 @@ def kitti_false_detections(
     # DelayedStaticMap's delay counts the scans held back after the newest; "at least N old" holds back N - 1
     smap = DelayedStaticMap(delay_scans=max(map_delay_scans - 1, 0), voxel_m=0.2, radius_m=np.inf)
     counts, times = [], []
-    for T, scan in _kitti_scans(kitti):
+    for T, scan in scans if scans is not None else _kitti_scans(kitti):
         w0 = time.perf_counter()
         counts.append(len(det.detect(scan, T, static_map_world=smap.points if smap.points.shape[0] else None)))
         times.append(time.perf_counter() - w0)
@@ -460,6 +471,7 @@ def bench_detect(
         raise ConfigError(f"--flight-s: expected seconds >= 0, got {flight_s}")
     if kitti is not None and not kitti.is_dir():
         raise FileNotFoundError(f"--kitti: KITTI folder not found: {kitti}")
+    kitti_scans = _kitti_scans(kitti) if kitti is not None else None  # read (and checked) before the timed work
 
     cfg = _load_config(config)
     con = Console()
@@ -554,7 +566,7 @@ def bench_detect(
                   f"({time.perf_counter() - w0:.0f} s to simulate and detect)")
     if kitti is not None:
         for confirm in (1, 2):
-            fp, times, kd = kitti_false_detections(kitti, cfg, confirm)
+            fp, times, kd = kitti_false_detections(kitti, cfg, confirm, scans=kitti_scans)
             seg0 = kd.last.segmentation
             g = seg0.ground_region()
             con.print(f"KITTI 10 real scans (no drone), confirm_scans={confirm}: false detections per scan {fp} "

@@ -62,6 +62,8 @@ __all__ = [
     "KittiRecording",
     "is_kitti_folder",
     "kitti_scan_to_lidar_scan",
+    "read_kitti_bin",
+    "read_kitti_poses",
 ]
 
 # KITTI odometry calib.txt "Tr" (velodyne -> rectified cam0) of sequences 00, 01, 02 (all 2011_10_03 drives).
@@ -384,6 +386,46 @@ def _in_sequence(t: np.ndarray) -> np.ndarray:
     return keep
 
 
+def _good_points(pts: np.ndarray) -> np.ndarray:
+    """Mask of the (N, 4) x, y, z, reflectance points that are not damaged: finite, reflectance in 0-1 and within
+    ``KITTI_MAX_POINT_RANGE_M``."""
+    with np.errstate(over="ignore", invalid="ignore"):  # a damaged float squares to inf: judged here
+        ok = np.all(np.isfinite(pts), axis=1) & (pts[:, 3] >= 0.0) & (pts[:, 3] <= 1.0)
+        xyz = pts[:, :3].astype(np.float64)
+        ok &= np.einsum("ij,ij->i", xyz, xyz) <= KITTI_MAX_POINT_RANGE_M**2
+    return ok
+
+
+def read_kitti_bin(path: str | Path) -> tuple[np.ndarray, int]:
+    """A KITTI ``.bin`` scan as (N, 4) float32 x, y, z, reflectance in storage order, its damaged points (see
+    :func:`kitti_scan_to_lidar_scan`) left out, and how many were. A file whose size is not a whole number of
+    16-byte points (cut short) is a :class:`ReaderError` naming it."""
+    p = Path(path)
+    raw = p.read_bytes()
+    if len(raw) % 16:
+        raise ReaderError(f"{p}: truncated .bin scan: {len(raw)} bytes is not a whole number of 16-byte points "
+                          "(float32 x, y, z, reflectance)")
+    pts = np.frombuffer(raw, np.float32).reshape(-1, 4)
+    ok = _good_points(pts)
+    return pts[ok], int(pts.shape[0] - np.count_nonzero(ok))
+
+
+def read_kitti_poses(path: str | Path) -> np.ndarray:
+    """(N, 4, 4) KITTI poses from a file of row-major 3x4 matrices (12 numbers a line), rotations checked and put
+    back on SO(3); a line that is not 12 finite numbers, or whose rotation is not one, is an error naming it."""
+    path = Path(path)
+    arr = _loadtxt(path, "ground-truth poses")
+    if arr.shape[1] != 12:
+        raise ReaderError(f"{path}: expected 12 numbers (3x4 row-major) per pose, got {arr.shape[1]}")
+    P = np.tile(np.eye(4), (arr.shape[0], 1, 1))
+    P[:, :3, :] = arr.reshape(-1, 3, 4)
+    bad, err, det = _not_rotations(P[:, :3, :3])
+    if bad.size:
+        raise ReaderError(f"{path}: ground-truth poses: line {_line_of_row(path, int(bad[0]))}: the 3x3 block is "
+                          f"not a rotation (max |R^T R - I| = {err[0]:.3g}, det = {det[0]:.3g})")
+    return _orthonormalise(P)
+
+
 def kitti_scan_to_lidar_scan(
     points: np.ndarray, t_start_ns: int, period_s: float = SCAN_PERIOD_S
 ) -> tuple[LidarScan | None, int]:
@@ -394,10 +436,7 @@ def kitti_scan_to_lidar_scan(
     azimuth, sweep starting facing backwards, clockwise) and the rebuilt ring.
     """
     pts = np.asarray(points, dtype=np.float32).reshape(-1, 4)
-    with np.errstate(over="ignore", invalid="ignore"):  # a damaged float squares to inf: judged below
-        ok = np.all(np.isfinite(pts), axis=1) & (pts[:, 3] >= 0.0) & (pts[:, 3] <= 1.0)
-        ok &= np.einsum("ij,ij->i", pts[:, :3].astype(np.float64), pts[:, :3].astype(np.float64)) <= (
-            KITTI_MAX_POINT_RANGE_M**2)
+    ok = _good_points(pts)
     n_bad = int(pts.shape[0] - np.count_nonzero(ok))
     pts = pts[ok]
     if pts.shape[0] == 0:
@@ -521,16 +560,7 @@ class KittiRecording(Recording):
 
     @staticmethod
     def _read_poses(path: Path) -> np.ndarray:
-        arr = _loadtxt(path, "ground-truth poses")
-        if arr.shape[1] != 12:
-            raise ReaderError(f"{path}: expected 12 numbers (3x4 row-major) per pose, got {arr.shape[1]}")
-        P = np.tile(np.eye(4), (arr.shape[0], 1, 1))
-        P[:, :3, :] = arr.reshape(-1, 3, 4)
-        bad, err, det = _not_rotations(P[:, :3, :3])
-        if bad.size:
-            raise ReaderError(f"{path}: ground-truth poses: line {_line_of_row(path, int(bad[0]))}: the 3x3 block is "
-                              f"not a rotation (max |R^T R - I| = {err[0]:.3g}, det = {det[0]:.3g})")
-        return _orthonormalise(P)
+        return read_kitti_poses(path)
 
     def _add_truth(self, name: str, t_ns: np.ndarray, T: np.ndarray) -> None:
         def gen() -> Iterator[Record]:

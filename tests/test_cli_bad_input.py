@@ -495,6 +495,36 @@ def test_localize_and_bench_nav_report_what_the_reader_skipped(shared_data, tmp_
     assert want in " ".join(out.split())
 
 
+def test_bench_detect_kitti_reads_its_scans_and_poses_through_the_kitti_checks(tmp_path, monkeypatch, capsys):
+    # before: a scan cut short ("cannot reshape array") and a ragged pose line ("the number of columns changed")
+    # were tracebacks, a NaN pose was used as it was, a NaN point ended in "LidarScan.points_xyz: 1 non-finite
+    # value(s)" naming no file; all of it after the simulated sweeps had been timed
+    k = tmp_path / "k"
+    (k / "velodyne_first10").mkdir(parents=True)
+    rng = np.random.default_rng(1)
+    for i in range(2):
+        pts = np.column_stack([rng.uniform(-20, 20, (200, 3)), rng.uniform(0, 1, 200)]).astype(np.float32)
+        pts.tofile(k / "velodyne_first10" / f"{i:06d}.bin")
+    pose = "1 0 0 0 0 1 0 0 0 0 1 0\n"
+    (k / "KITTI_00_gt_poses_evo.txt").write_text(pose * 2)
+    args = ("bench", "detect", "--kitti", k, "--scans", "1", "--flight-s", "0", "--trials", "0")
+    bad = k / "velodyne_first10" / "000001.bin"
+    good = bad.read_bytes()
+    bad.write_bytes(good[:-5])
+    assert one_error(monkeypatch, capsys, *args) == (
+        f"saa: error: {bad}: truncated .bin scan: 3195 bytes is not a whole number of 16-byte points "
+        "(float32 x, y, z, reflectance)")
+    bad.write_bytes(good)
+    (k / "KITTI_00_gt_poses_evo.txt").write_text(pose + "1 0 0 nan 0 1 0 0 0 0 1 0\n")
+    assert one_error(monkeypatch, capsys, *args).startswith(
+        f"saa: error: {k / 'KITTI_00_gt_poses_evo.txt'}: cannot parse ground-truth poses: line 2 has a non-finite")
+    (k / "KITTI_00_gt_poses_evo.txt").write_text(pose + "1 0 0 0 0 1 0 0 0 0 1\n")
+    assert "line 2 is not 12 numbers" in one_error(monkeypatch, capsys, *args)
+    (k / "KITTI_00_gt_poses_evo.txt").write_text(pose)
+    assert one_error(monkeypatch, capsys, *args) == (
+        f"saa: error: {k / 'KITTI_00_gt_poses_evo.txt'}: 1 poses for 2 scans in velodyne_first10")
+
+
 # ---------------------------------------------------------------------------------------------- perception
 def test_project_lidar_and_calib_options(tmp_path, monkeypatch, capsys):
     f = tmp_path / "x"
