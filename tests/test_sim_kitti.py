@@ -229,3 +229,25 @@ def test_replay_bridges_kittis_imu_dropouts_with_rows_that_measure_the_motion(pl
     e_rep = _imu_prediction_errors(plan_full.truth, plan_full.imu, starts, horizon_s=2.0)
     e_raw = _imu_prediction_errors(plan_full.truth, raw_imu, starts, horizon_s=2.0)
     assert e_rep.max() < 0.1 and e_raw.max() > 1.0, (e_rep.round(3), e_raw.round(3))
+
+
+def test_damage_the_reader_skips_in_the_kitti_folder_is_reported(shared_data, tmp_path):
+    # before: a damaged IMU row (1e30 m/s^2) or a GPS row thrown two hours ahead was dropped by the reader and the
+    # replay said nothing of it
+    from eval.sim.kitti_replay import KittiReplayConfig, plan_kitti_replay
+
+    src = shared_data / "kitti00"
+    if not (src / "KittiEquivBiasedImu.txt").is_file():
+        pytest.skip("shared data: kitti00 not present")
+    k = tmp_path / "k"
+    k.mkdir()
+    for f in src.iterdir():
+        if f.name not in ("KittiEquivBiasedImu.txt", "velodyne_first10"):
+            (k / f.name).symlink_to(f)
+    rows = (src / "KittiEquivBiasedImu.txt").read_text().splitlines()
+    vals = rows[5000].split()
+    vals[2] = "1e30"
+    rows[5000] = " ".join(vals)
+    (k / "KittiEquivBiasedImu.txt").write_text("\n".join(rows) + "\n")
+    plan = plan_kitti_replay(k, KittiReplayConfig(duration_s=1.0))
+    assert plan.notes["skipped in the KITTI folder"] == "KittiEquivBiasedImu.txt: 1 rows beyond any IMU's range"

@@ -491,6 +491,8 @@ def plan_kitti_replay(kitti_dir: str | Path, cfg: KittiReplayConfig | None = Non
     acc = np.array([r.accel_mps2 for r in imu])
     gyr = np.array([r.gyro_radps for r in imu])
     notes: dict[str, str] = {}
+    if rec.skipped:  # damaged rows the reader left out: the replay is built from the rest, and says so
+        notes["skipped in the KITTI folder"] = rec.skipped.summary()
     R_align = np.eye(3)
     if cfg.gravity_align:
         interp0 = TruthInterpolator(ts, T)
