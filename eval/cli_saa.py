@@ -99,7 +99,12 @@ def saa_eval(
     tracks_dir = tracks or _default_tracks()
     real = None
     if tracks_dir.is_dir():
-        real = enc.load_uav_tracks(tracks_dir, ecfg.dt_s)
+        from hw.recording import SkipCounter
+
+        track_skips = SkipCounter()
+        real = enc.load_uav_tracks(tracks_dir, ecfg.dt_s, track_skips)
+        if track_skips:
+            console.print(f"[yellow]real tracks: skipped {track_skips.summary()}[/]")
     elif tracks is not None and tracks.exists():
         raise NotADirectoryError(f"--tracks {tracks}: not a folder (expected a folder of *.csv drone tracks)")
     elif tracks is not None:

@@ -219,21 +219,31 @@ class EncounterSpec:
 
 
 # ------------------------------------------------------------------------------------------------------ real tracks
-def load_uav_tracks(folder: str | Path, dt_s: float = 0.1) -> dict[str, np.ndarray]:
+def load_uav_tracks(folder: str | Path, dt_s: float = 0.1, skipped=None) -> dict[str, np.ndarray]:
     """Real drone trajectories (motion capture, world frame, m) resampled to ``dt_s``: ``{file stem: (K, 3)}``.
 
     Reads every ``*.csv`` with columns ``secs,nsecs,x,y,z`` through :func:`eval.track_eval.read_track_csv`;
-    samples at the same time are kept once.
+    samples at the same time are kept once. What is left out is counted in ``skipped`` (a
+    :class:`hw.recording.SkipCounter`, stream: the file name): damaged stamps, and motion-capture glitch samples
+    (faster than track-eval's ``max_speed_mps`` against both neighbours), as track-eval leaves them out.
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"uav_tracks folder not found: {folder}")
-    from eval.track_eval import read_track_csv
+    from eval.track_eval import EvalConfig, glitch_free, read_track_csv
+    from hw.recording import SkipCounter
 
+    skipped = SkipCounter() if skipped is None else skipped
+    max_speed = EvalConfig().max_speed_mps
     out: dict[str, np.ndarray] = {}
     for path in sorted(folder.glob("*.csv")):
         # the track reader of track-eval: bad fields name line and column, damaged stamps are left out
-        t_ns, xyz = read_track_csv(path)
+        t_ns, xyz = read_track_csv(path, skipped)
+        keep = glitch_free(t_ns, xyz, max_speed)
+        if not keep.all():  # a sample 1e30 m away would put the intruder there
+            skipped.skip(path.name, f"motion-capture glitch samples (faster than {max_speed:g} m/s against their "
+                         "neighbours)", int((~keep).sum()))
+            t_ns, xyz = t_ns[keep], xyz[keep]
         if len(t_ns) < 10:
             raise ReaderError(f"{path}: only {len(t_ns)} samples")
         secs, nsecs = np.divmod(t_ns, 1_000_000_000)

@@ -259,20 +259,28 @@ class TrackData:
     skipped: SkipCounter = field(default_factory=SkipCounter)  # damaged stamps left out by read_track_csv
 
 
-def resample_track(t_ns: np.ndarray, pos: np.ndarray, rate_hz: float, max_gap_s: float, max_speed_mps: float):
-    """(grid t_ns, positions (G, 3), valid (G,), velocity (G, 3), dropped glitch count) on a ``rate_hz`` grid."""
+def glitch_free(t_ns: np.ndarray, pos: np.ndarray, max_speed_mps: float) -> np.ndarray:
+    """Mask of the motion-capture samples that are not glitches: a glitch sample is far from both neighbours at an
+    implausible speed (more than ``max_speed_mps``)."""
     t = (t_ns - t_ns[0]) * 1e-9
     keep = np.ones(t.size, dtype=bool)
     if t.size >= 3:
-        # a glitch sample is far from both neighbours at an implausible speed; bunched stamps (dt ~ 0) are not
-        # glitches, so the speed uses at least one nominal sample period. An end sample has one neighbour: it is the
-        # glitch when that step is implausible and the neighbour's next one is not
+        # bunched stamps (dt ~ 0) are not glitches, so the speed uses at least one nominal sample period. An end
+        # sample has one neighbour: it is the glitch when that step is implausible and the neighbour's next one is not
         dt_prev = np.maximum(np.diff(t), 0.01)
-        step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
-        fast = step / dt_prev > max_speed_mps
+        with np.errstate(over="ignore", invalid="ignore"):  # a 1e30 m sample: its steps are inf, so fast
+            step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+            fast = ~(step / dt_prev <= max_speed_mps)
         keep[1:-1] = ~(fast[:-1] & fast[1:])
         keep[0] = not (fast[0] and not fast[1])
         keep[-1] = not (fast[-1] and not fast[-2])
+    return keep
+
+
+def resample_track(t_ns: np.ndarray, pos: np.ndarray, rate_hz: float, max_gap_s: float, max_speed_mps: float):
+    """(grid t_ns, positions (G, 3), valid (G,), velocity (G, 3), dropped glitch count) on a ``rate_hz`` grid."""
+    t = (t_ns - t_ns[0]) * 1e-9
+    keep = glitch_free(t_ns, pos, max_speed_mps)
     glitches = int((~keep).sum())
     t, pos = t[keep], pos[keep]
     period = 1.0 / rate_hz

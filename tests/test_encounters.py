@@ -338,6 +338,27 @@ def test_a_camera_that_confirms_makes_the_battery_act_on_the_first_detection():
     assert r2["n_detections"] == r0["n_detections"]
 
 
+def test_uav_track_glitches_and_thrown_stamps_are_left_out_and_counted(tmp_path):
+    # before: a motion-capture glitch sample (1e30 m) was resampled into the track, so an encounter could put the
+    # intruder there, and what the track reader left out was not said
+    from hw.recording import SkipCounter
+
+    d = tmp_path / "tracks"
+    d.mkdir()
+    rows = ["secs,nsecs,x,y,z"] + [f"{100 + k // 100},{(k % 100) * 10_000_000},{0.01 * k},0,1" for k in range(300)]
+    (d / "a.csv").write_text("\n".join(rows) + "\n")
+    clean = load_uav_tracks(d, 0.1)["a"]
+    rows[151] = "101,500000000,1e30,0,1"
+    rows[201] = "7300,0,2.0,0,1"  # its stamp two hours ahead
+    (d / "a.csv").write_text("\n".join(rows) + "\n")
+    sk = SkipCounter()
+    got = load_uav_tracks(d, 0.1, sk)["a"]
+    assert sk == {("a.csv", "motion-capture glitch samples (faster than 20 m/s against their neighbours)"): 1,
+                  ("a.csv", "samples with a stamp far off their neighbours"): 1}
+    assert np.abs(got).max() < 10.0
+    np.testing.assert_allclose(got, clean, atol=1e-9)  # both holes bridged by the neighbours on a straight line
+
+
 def test_uav_track_csv_round_trip_and_bad_header(tmp_path):
     d = tmp_path / "tracks"
     d.mkdir()
