@@ -423,6 +423,11 @@ def _mcap_bad_chunks_skipped(on_bad):
         sm.msgsrc = orig
 
 
+def _sqlite_damage(err: Exception) -> bool:
+    """Whether ``err`` is SQLite's (apsw's, through rosbags) word for a damaged database page."""
+    return "malformed" in str(err).lower() or type(err).__name__ == "CorruptError"
+
+
 def _zstd_error() -> type[Exception]:
     """The zstd module's error class, from where rosbags takes zstd (Python 3.14's, else the backport)."""
     try:
@@ -562,6 +567,8 @@ class RosbagRecording(Recording):
         self.reorder_window_ns = int(reorder_window_ns)
         self._tmp: tempfile.TemporaryDirectory | None = None
         self._salvaged = False
+        self._sqlite_salvaged = False  # read from a salvaged copy of a db3 with damaged pages (done at most once)
+        self._typestore = None
         self._reader = None
         self._velodyne: dict = {}
         # per lidar topic: the field the point times came from ('time', 't', ...) or 'azimuth' (computed)
@@ -717,6 +724,52 @@ class RosbagRecording(Recording):
                                       "does not list (not read)")
         return counts
 
+    def _sqlite_file(self) -> Path | None:
+        """The one sqlite3 storage file of this bag (a .db3, or a folder holding one and nothing else to read), when
+        it has not been salvaged yet; None otherwise."""
+        if self._sqlite_salvaged:
+            return None
+        p = self.path
+        if p.is_file():
+            db = p if p.suffix.lower() == ".db3" else None
+        else:
+            files = sorted(p.glob("*.db3"))
+            db = files[0] if len(files) == 1 and not any(p.glob("*.mcap")) else None
+        if db is None:
+            return None
+        with db.open("rb") as f:
+            return db if f.read(16) == b"SQLite format 3\x00" else None
+
+    def _salvaged_sqlite(self, db: Path) -> Path:
+        """A complete copy of ``db`` with every message its pages still hold (:func:`salvage_sqlite`: through SQLite
+        up to a damaged page, then from the leaf pages), what was lost counted."""
+        if self._tmp is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="saa-db3-")
+        out_dir = Path(self._tmp.name) / "salvaged"
+        out_dir.mkdir(exist_ok=True)
+        fixed, copied, total = salvage_sqlite(db, out_dir)
+        self._sqlite_salvaged = True
+        self.skipped.skip(db.name, "sqlite3 bags with damaged pages (read from what they still hold)")
+        if total is not None and total > copied:
+            self.skipped.skip(db.name, "messages lost with those pages (the bag's metadata count)", total - copied)
+        return fixed
+
+    def _reopen_salvaged(self, db: Path) -> None:
+        """Go on reading from a salvaged copy of ``db``: its reader and connections replace the damaged file's."""
+        from rosbags.highlevel import AnyReader
+
+        reader = AnyReader([self._salvaged_sqlite(db)], default_typestore=self._typestore)
+        reader.open()
+        by_topic: dict[str, list] = {}
+        for c in reader.connections:
+            by_topic.setdefault(c.topic, []).append(c)
+        old, self._reader = self._reader, reader
+        self._connections = {t: by_topic.get(t, []) for t in self._selected}
+        try:
+            old.close()
+        except Exception:  # noqa: BLE001 - the damaged file's reader: closing it must not mask the read
+            pass
+
     @staticmethod
     def _has_sidecar(db: Path) -> bool:
         return any(db.with_name(db.name + s).exists() for s in ("-wal", "-journal"))
@@ -727,12 +780,21 @@ class RosbagRecording(Recording):
 
         default = get_typestore(Stores.ROS2_HUMBLE)
         register_custom_types(default)
+        self._typestore = default
         storage = self._storage_path()
         self._check_magic(storage)
         self._check_metadata(storage)
         try:
-            self._reader = AnyReader([storage], default_typestore=default)
-            self._reader.open()
+            try:
+                self._reader = AnyReader([storage], default_typestore=default)
+                self._reader.open()
+            except AnyReaderError as err:
+                db = self._sqlite_file() if _sqlite_damage(err) else None
+                if db is None:
+                    raise
+                # a db3 whose damaged pages SQLite refuses at opening: read what its pages still hold
+                self._reader = AnyReader([self._salvaged_sqlite(db)], default_typestore=default)
+                self._reader.open()
         except (EOFError, _zstd_error()) as err:
             # a file-compressed bag (compression_mode: file) is decompressed whole on opening. EOFError must not
             # escape: click takes it for end of input at a prompt, and the CLI would say "saa: interrupted"
@@ -891,6 +953,17 @@ class RosbagRecording(Recording):
                         stuck = 0
                     self.last_error = f"{self.path.name}: after {last}: {type(err).__name__}: {err}"
                     src = ros1.reader.messages(connections=conns, start=t_last)
+                    resume_skip = n_at_last if t_last is not None else 0
+                    continue
+                db = self._sqlite_file() if _sqlite_damage(err) else None
+                if db is not None:
+                    # a damaged page of a db3 met mid-read: go on from a salvaged copy, from the last stamp
+                    # yielded, past the messages already yielded at it (those before it are not read again)
+                    self._reopen_salvaged(db)
+                    self.last_error = f"{self.path.name}: after {last}: {type(err).__name__}: {err}"
+                    conns = [c for t in self._selected for c in self._connections[t]]
+                    reader = self._reader
+                    src = reader.messages(connections=conns, start=t_last)
                     resume_skip = n_at_last if t_last is not None else 0
                     continue
                 raise ReaderError(

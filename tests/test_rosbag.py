@@ -229,6 +229,46 @@ def test_ros2_message_compressed_bag_with_one_message_that_does_not_decompress(t
     assert got == [T0 + k * 5_000_000 for k in range(100) if k != 39]
 
 
+def test_sqlite3_bag_with_a_damaged_page_is_read_from_what_its_pages_hold(tmp_path):
+    # before: a zero-filled page of a message's data ended the read ("cannot read past topic /points message #N ...:
+    # CorruptError: database disk image is malformed"), every later message lost; one in the table's tree made
+    # SQLite refuse the file at opening ("cannot open bag: ... database disk image is malformed")
+    from hw.bag_writer import BagWriter
+
+    bag = tmp_path / "b"
+    rng = np.random.default_rng(0)
+    with BagWriter(bag, storage="sqlite3") as w:
+        for k in range(20):  # 2000-point clouds: their data spans overflow pages, read only when the row is
+            n = 2000
+            w.write("/points", LidarScan(t_ns=T0 + k * 100_000_000, points_xyz=rng.uniform(-20, 20, (n, 3)),
+                                         t_offset_ns=np.sort(rng.integers(0, 99_000_000, n)),
+                                         intensity=np.zeros(n, np.float32), ring=np.zeros(n, np.uint16)))
+            for j in range(20):
+                w.write("/imu", ImuSample(T0 + k * 100_000_000 + j * 5_000_000, np.array([0.0, 0.0, 9.8]), np.zeros(3)))
+    with open_recording(bag) as rec:
+        good = [(type(r).__name__, r.t_ns) for r in rec]
+    (db,) = bag.glob("*.db3")
+    orig = db.read_bytes()
+    page = int.from_bytes(orig[16:18], "big")
+    salvaged = "sqlite3 bags with damaged pages (read from what they still hold)"
+    lost_key = (db.name, "messages lost with those pages (the bag's metadata count)")
+    paths = set()
+    for k in range(2, len(orig) // page, 7):
+        data = bytearray(orig)
+        data[k * page : (k + 1) * page] = bytes(page)
+        db.write_bytes(bytes(data))
+        with open_recording(bag) as rec:
+            got = [(type(r).__name__, r.t_ns) for r in rec]
+            skipped = dict(rec.skipped)
+            if (db.name, salvaged) in skipped:
+                paths.add("mid-read" if "CorruptError" in (rec.last_error or "") else "at opening")
+                assert len(got) == len(good) - skipped.get(lost_key, 0) and len(got) < len(good), k
+                assert set(got) <= set(good), k  # nothing invented (a zeroed page the read never fails on is
+                # beyond any check: sqlite3 pages carry no checksum)
+        assert len(set(got)) == len(got) and [t for _, t in got] == sorted(t for _, t in got), k
+    assert paths == {"mid-read", "at opening"}
+
+
 def test_ros1_message_record_that_does_not_parse_is_skipped(tmp_path):
     # An uncompressed chunk whose one message record is damaged: that message alone is lost.
     from rosbags.rosbag1 import Reader as Reader1
