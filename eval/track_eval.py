@@ -112,14 +112,15 @@ def _open_text(path: Path, what: str):
     return io.StringIO(text, newline="")
 
 
-def _track_number(text: str, conv, path: Path, line_no: int, col: str):
-    """One field of a track row as ``conv`` (int or float); a bad field names the file, line and column."""
+def _track_number(text: str, conv, path: Path, line_no: int, col: str, what_file: str = "track file"):
+    """One field of a track (or detections) row as ``conv`` (int or float); a bad field names the file, line and
+    column."""
     try:
         return conv(text)
     except ValueError:
         shown = repr(text) if len(text) <= 40 else f"{text[:40]!r}... ({len(text)} characters)"  # a zeroed region
         what = "empty" if not text.strip() else f"{shown} is not {'an integer' if conv is int else 'a number'}"
-        raise TrackFileError(f"track file {path}, line {line_no}, column {col}: {what}") from None
+        raise TrackFileError(f"{what_file} {path}, line {line_no}, column {col}: {what}") from None
 
 
 def read_track_csv(path: Path, skipped: SkipCounter | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -216,16 +217,22 @@ def read_detections_csv(path: Path) -> dict[int, list[Detection]]:
         scans: dict[int, list[Detection]] = {}
         last_t = None
         for line_no, row in enumerate(reader, start=2):
-            try:
-                t = int(row["t_ns"])
-                p = np.array([float(row[c]) for c in ("x", "y", "z")])
-                if has_cov:
-                    xx, xy, xz, yy, yz, zz = (float(row[c]) for c in cov_cols)
-                    cov = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
-                else:
-                    cov = np.eye(3) * 0.04
-            except (TypeError, ValueError) as err:
-                raise TrackFileError(f"detections file {path}, line {line_no}: bad number: {err}") from err
+            # DictReader puts the fields beyond the header under None and fills a short row with None
+            extra, given = row.pop(None, []), [v for v in row.values() if v is not None]
+            if extra or len(given) != len(cols):  # cut short, or two rows run together
+                raise TrackFileError(
+                    f"detections file {path}, line {line_no}: {len(given) + len(extra)} fields, header has {len(cols)}")
+
+            def num(c, conv=float, row=row, line_no=line_no):
+                return _track_number(row[c], conv, path, line_no, c, "detections file")
+
+            t = num("t_ns", int)
+            p = np.array([num(c) for c in ("x", "y", "z")])
+            if has_cov:
+                xx, xy, xz, yy, yz, zz = (num(c) for c in cov_cols)
+                cov = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+            else:
+                cov = np.eye(3) * 0.04
             if not (np.all(np.isfinite(p)) and np.all(np.isfinite(cov))):
                 raise TrackFileError(f"detections file {path}, line {line_no}: NaN/inf position or covariance")
             if last_t is not None and t < last_t:

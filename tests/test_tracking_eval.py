@@ -201,6 +201,24 @@ def test_a_row_of_more_fields_than_the_header_names_the_line(tmp_path):
         te.read_track_csv(p)
 
 
+def test_detections_rows_of_the_wrong_field_count_or_a_bad_field_name_line_and_column(tmp_path):
+    # before: a row of more fields than the header (two rows run together) was read from its first ones and the
+    # other lost without a word; one of fewer said "bad number: float() argument must be a string or a real
+    # number, not 'NoneType'"; a bad field "bad number: could not convert string to float: ..." with the whole field
+    p = tmp_path / "d.csv"
+    for body, msg in (
+        ("100,1,2,3\n200,1,2,3300,1,2,3\n", r"d.csv, line 3: 7 fields, header has 4$"),
+        ("100,1,2,3\n200,1,2\n", r"d.csv, line 3: 3 fields, header has 4$"),
+        ("100,1,2,3\n200,1,x,3\n", r"d.csv, line 3, column y: 'x' is not a number$"),
+        ("100,1,2,3\n2e2,1,2,3\n", r"d.csv, line 3, column t_ns: '2e2' is not an integer$"),
+    ):
+        p.write_text("t_ns,x,y,z\n" + body)
+        with pytest.raises(te.TrackFileError, match=r"detections file .*" + msg):
+            te.read_detections_csv(p)
+    p.write_text("t_ns,x,y,z\n100,1,2,3\n200,1,2,3\n")
+    assert sorted(te.read_detections_csv(p)) == [100, 200]
+
+
 def test_a_stamp_far_off_its_neighbours_is_skipped_and_counted(tmp_path):
     # before: a row 100000 s ahead sorted last and the 10 Hz grid covered 100000 s (the run never ended); a row
     # 1000 s behind sorted first (a 1000 s grid) and nothing was reported
