@@ -17,10 +17,13 @@ States::
                                                                                POSCTL, ArduCopter LOITER or BRAKE)
     STOPPED    terminal: the mode left OFFBOARD/GUIDED (a pilot, a ground   -> send nothing, ever again
                station, or our own hold request), the heartbeat was lost
-               for > 2 s, the vehicle disarmed, or OFFBOARD/GUIDED was refused
+               for > 2 s, the vehicle disarmed, OFFBOARD/GUIDED was refused, or
+               the mode changed to another while it was being asked for
 
 Pilot authority: once the vehicle has been in OFFBOARD/GUIDED, any mode other than those stops commanding at once
-and for good: the supervisor never asks for OFFBOARD/GUIDED again by itself (a new session is a restart). It never
+and for good: the supervisor never asks for OFFBOARD/GUIDED again by itself (a new session is a restart). A mode
+change by anyone else after it first asked for OFFBOARD/GUIDED (and before that showed) stops it too: its next
+request would take the vehicle from whoever chose that mode. It never
 asks to arm unless ``allow_arm`` is set, and never for OFFBOARD/GUIDED on a disarmed vehicle without it. A vehicle
 that is not armed is only ever sent zero velocity; with ``allow_arm`` the supervisor asks once to arm, holds until
 the heartbeat shows it armed, and stops when it has not within ``arm_timeout_s``; a disarm after that stops it.
@@ -189,6 +192,7 @@ class Supervisor:
         self._t_state = 0
         self._t_mode_req: int | None = None
         self._t_engage_req: int | None = None
+        self._mode_at_engage_req: str | None = None  # the mode the vehicle was in when OFFBOARD/GUIDED was first asked
         self._mode_requested: str | None = None
         self._hold_requested = False
         self._was_in_command = False
@@ -286,7 +290,12 @@ class Supervisor:
                 self._was_in_command = True
                 self._go(t, SupervisorState.ACTIVE, f"autopilot in {x.autopilot_mode}", events)
             elif c.engage:
-                if fault and t - self._t_first > c.startup_grace_s * 1e9:
+                if self._t_engage_req is not None and x.autopilot_mode != self._mode_at_engage_req:
+                    # Someone else chose a mode after we asked (and before ours showed): the pilot's choice wins,
+                    # a retry of ours must not take the vehicle from them.
+                    self._go(t, SupervisorState.STOPPED, f"mode changed to {x.autopilot_mode} by the pilot or a "
+                             f"ground station while asking for {ENGAGE_MODE[kind]}: stopped, not asking again", events)
+                elif fault and t - self._t_first > c.startup_grace_s * 1e9:
                     self._go(t, SupervisorState.STOPPED, f"not engaging: {fault}", events)
                 elif self._t_engage_req is not None and t - self._t_engage_req > c.engage_timeout_s * 1e9:
                     self._go(t, SupervisorState.STOPPED, f"{ENGAGE_MODE[kind]} refused: not in it "
@@ -311,6 +320,7 @@ class Supervisor:
                     request_mode = ENGAGE_MODE[kind]
                     if self._t_engage_req is None:
                         self._t_engage_req = t
+                        self._mode_at_engage_req = x.autopilot_mode
 
         if self.state == SupervisorState.ACTIVE and fault:
             self._go(t, SupervisorState.FAILSAFE, f"failsafe: {fault}", events)

@@ -186,6 +186,31 @@ def test_guided_refused_stops_after_timeout():
     assert sup.state == SupervisorState.STOPPED and "GUIDED refused" in sup.reason
 
 
+def test_a_mode_chosen_while_guided_is_being_asked_for_wins():
+    # before: GUIDED, denied (e.g. the EKF not ready yet), was asked for again every second for engage_timeout_s
+    # after the pilot had switched to ALT_HOLD, so a later grant took the vehicle from the pilot
+    w = World()
+    w.grant_modes = False
+    sup = Supervisor()
+    w.run(sup, 0.2)
+    assert [m for _, m in w.requests] == ["GUIDED"] and sup.state == SupervisorState.ENGAGING
+    w.mode = "ALT_HOLD"  # the pilot flies it
+    d = w.run(sup, 0.05)[-1]
+    assert sup.state == SupervisorState.STOPPED and d.action == Action.NONE
+    assert sup.reason == ("mode changed to ALT_HOLD by the pilot or a ground station while asking for GUIDED: "
+                          "stopped, not asking again")
+    w.grant_modes = True
+    ds = w.run(sup, 6.0)
+    assert [m for _, m in w.requests] == ["GUIDED"] and all(d.action == Action.NONE for d in ds)
+    # a mode change before anything was asked (waiting for the pilot to arm) is no reason to stop
+    w = World(armed=False)
+    sup = Supervisor()
+    w.run(sup, 1.0)
+    w.mode, w.armed = "ALT_HOLD", True
+    w.run(sup, 1.0)
+    assert [m for _, m in w.requests] == ["GUIDED"] and sup.state == SupervisorState.ACTIVE
+
+
 def test_never_arms_unless_allowed():
     w = World(armed=False)
     sup = Supervisor()
