@@ -713,6 +713,7 @@ class LiveApp:
         self.report = LiveReport(parts=self.report.parts, run_dir=self.report.run_dir)
         self._camera_counts_base = dict(self._camera_worker_counts)
         self.supervisor = Supervisor(self.cfg.live.supervisor)
+        self.link.take_heartbeats()  # those of an earlier session or between sessions are not this one's
         self.guidance = None
         self.nav_origin = None  # set when the supervisor first has control (the mission is relative to it)
         if self.link.heartbeat is None:
@@ -1064,7 +1065,7 @@ class LiveApp:
             heartbeat_last_ns=link.last_heartbeat_ns,
             setpoint_enu_mps=None if g_out is None else g_out.velocity_enu_mps,
             yaw_rate_radps=0.0 if g_out is None else g_out.yaw_rate_radps, nav_reason=why,
-            landed_state=getattr(link, "landed_state", None),
+            landed_state=getattr(link, "landed_state", None), heartbeats_seen=link.take_heartbeats(),
         )
         d = self.supervisor.step(x)
         self.last_decision = d

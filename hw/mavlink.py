@@ -709,6 +709,8 @@ class MavlinkLink:
         self.landed_state: str | None = None
         self.acks: dict[int, CommandAck] = {}
         self.mode_changes: list[tuple[int, str | None, str]] = []
+        # (mode, armed) of every heartbeat not yet taken (take_heartbeats): a mode shown between two looks is kept
+        self._heartbeats_since: deque[tuple[str, bool]] = deque(maxlen=1000)
         self.n_setpoints = 0
         self.n_odometry = 0
         self.rejected_signatures = 0
@@ -870,6 +872,7 @@ class MavlinkLink:
                 self.mode_changes.append((rec.t_ns, self.mode, rec.mode))
             self.mode, self.armed = rec.mode, rec.armed
             self.last_heartbeat_ns, self.heartbeat = rec.t_ns, rec
+            self._heartbeats_since.append((rec.mode, rec.armed))
         elif isinstance(rec, AttitudeTelemetry):
             self.attitude = rec
         elif isinstance(rec, LocalPositionTelemetry):
@@ -880,6 +883,13 @@ class MavlinkLink:
             self.acks[rec.command] = rec
         elif isinstance(rec, LandedStateTelemetry):
             self.landed_state = None if rec.landed_state == "undefined" else rec.landed_state
+
+    def take_heartbeats(self) -> tuple[tuple[str, bool], ...]:
+        """(mode, armed) of every heartbeat received since the last call, oldest first: the supervisor sees a mode
+        switched to and back, or a disarm and re-arm, that arrived between two of its steps."""
+        out = tuple(self._heartbeats_since)
+        self._heartbeats_since.clear()
+        return out
 
     def wait_autopilot(self, timeout_s: float = 10.0, sleep: Callable[[float], None] = time.sleep) -> HeartbeatTelemetry:
         """Heartbeat and poll until the autopilot's first heartbeat pins its ids; raise MavlinkError on timeout."""

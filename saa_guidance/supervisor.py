@@ -21,7 +21,8 @@ States::
                the mode changed to another while it was being asked for
 
 Pilot authority: once the vehicle has been in OFFBOARD/GUIDED, any mode other than those stops commanding at once
-and for good: the supervisor never asks for OFFBOARD/GUIDED again by itself (a new session is a restart). A mode
+and for good, also one shown only by a heartbeat between two steps (``SupervisorInputs.heartbeats_seen``: a switch
+flicked to LOITER and back, a disarm and re-arm): the supervisor never asks for OFFBOARD/GUIDED again by itself (a new session is a restart). A mode
 change by anyone else after it first asked for OFFBOARD/GUIDED (and before that showed) stops it too: its next
 request would take the vehicle from whoever chose that mode. It never
 asks to arm unless ``allow_arm`` is set, and never for OFFBOARD/GUIDED on a disarmed vehicle without it. A vehicle
@@ -135,6 +136,9 @@ class SupervisorInputs:
     yaw_rate_radps: float = 0.0
     nav_reason: str = ""
     landed_state: str | None = None  # "on_ground", "in_air", "takeoff", "landing" (EXTENDED_SYS_STATE); None: unknown
+    # (mode, armed) of every autopilot heartbeat since the previous step, oldest first: several arrive between two
+    # steps when the loop stalls or a switch is flicked and back, and the last one alone would hide the mode left
+    heartbeats_seen: tuple[tuple[str, bool], ...] = ()
 
     def __post_init__(self) -> None:
         # The last gate before MAVLink: a NaN or mis-shaped setpoint was sent as it was, a float t_ns truncated, and
@@ -152,6 +156,11 @@ class SupervisorInputs:
             sp = np.asarray(self.setpoint_enu_mps, dtype=np.float64)
             if sp.shape != (3,) or not np.all(np.isfinite(sp)):
                 raise RecordError(f"SupervisorInputs.setpoint_enu_mps: expected 3 finite m/s or None, got {sp.tolist()}")
+        if not isinstance(self.heartbeats_seen, tuple) or not all(
+                isinstance(h, tuple) and len(h) == 2 and isinstance(h[0], str) and isinstance(h[1], bool | np.bool_)
+                for h in self.heartbeats_seen):
+            raise RecordError(f"SupervisorInputs.heartbeats_seen: expected a tuple of (mode, armed) pairs, got "
+                              f"{self.heartbeats_seen!r}")
         try:
             yaw_ok = np.isfinite(float(self.yaw_rate_radps))
         except (TypeError, ValueError):
@@ -241,6 +250,20 @@ class Supervisor:
         kind = x.autopilot_kind
         in_command = kind is not None and x.autopilot_mode in COMMAND_MODES[kind]
 
+        left_mode = None  # a mode other than OFFBOARD/GUIDED shown since the last step after having been in it
+        disarm_seen = False
+        if self.state != SupervisorState.STOPPED and self.state != SupervisorState.WAITING and kind is not None:
+            for mode, armed in x.heartbeats_seen:
+                if mode in COMMAND_MODES[kind]:
+                    self._was_in_command = True  # (an OFFBOARD/GUIDED shown only between two steps counts too)
+                    self._armed_seen = self._armed_seen or bool(armed)
+                elif self._was_in_command and left_mode is None:
+                    left_mode = mode
+                if self._was_in_command and not armed and (self._armed_seen or not c.allow_arm):
+                    disarm_seen = True
+        if left_mode is None and self._was_in_command and not in_command:
+            left_mode = x.autopilot_mode
+
         if self.state != SupervisorState.STOPPED and self.state != SupervisorState.WAITING:
             # the link: a heartbeat older than the limit ends commanding for good
             if x.heartbeat_last_ns is None or t - x.heartbeat_last_ns > c.heartbeat_timeout_s * 1e9:
@@ -248,11 +271,12 @@ class Supervisor:
                 self._go(t, SupervisorState.STOPPED, f"autopilot heartbeat lost ({age:.2f} s > "
                          f"{c.heartbeat_timeout_s:g} s): stopped commanding", events)
             # pilot authority: out of OFFBOARD/GUIDED after having been in it
-            elif self._was_in_command and not in_command:
-                why = (f"hold mode {x.autopilot_mode} engaged after failsafe" if self._hold_requested
-                       else f"mode changed to {x.autopilot_mode} by the pilot or a ground station")
+            elif left_mode is not None:
+                back = f" (and back to {x.autopilot_mode})" if in_command else ""
+                why = (f"hold mode {left_mode} engaged after failsafe" if self._hold_requested
+                       else f"mode changed to {left_mode}{back} by the pilot or a ground station")
                 self._go(t, SupervisorState.STOPPED, why + ": stopped commanding, not taking control back", events)
-            elif self._was_in_command and x.armed is False and (self._armed_seen or not c.allow_arm):
+            elif self._was_in_command and (disarm_seen or x.armed is False and (self._armed_seen or not c.allow_arm)):
                 self._go(t, SupervisorState.STOPPED, "vehicle disarmed: stopped commanding", events)
             elif self._t_arm_req is not None and not self._armed_seen and t - self._t_arm_req > c.arm_timeout_s * 1e9:
                 self._go(t, SupervisorState.STOPPED, f"arming refused: not armed {c.arm_timeout_s:g} s after asking",

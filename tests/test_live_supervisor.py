@@ -168,6 +168,37 @@ def test_pilot_mode_change_stops_at_once_and_never_takes_control_back():
     assert len(w.requests) == n_req
 
 
+def test_a_mode_left_and_back_or_a_disarm_between_two_steps_still_stops():
+    # before: the supervisor saw only the newest heartbeat; a switch to LOITER and back to GUIDED (or a disarm and
+    # re-arm) whose heartbeats arrived between two of its steps (a loop stall, a switch flicked) went unseen and the
+    # companion went on commanding, where the same switch seen at a step stops it for good
+    w, sup = active()
+    d = sup.step(replace(w.inputs(), heartbeats_seen=(("LOITER", True), ("GUIDED", True))))
+    assert d.action == Action.NONE and sup.state == SupervisorState.STOPPED
+    assert sup.reason == ("mode changed to LOITER (and back to GUIDED) by the pilot or a ground station: stopped "
+                          "commanding, not taking control back")
+    assert all(d.action == Action.NONE for d in w.run(sup, 2.0))
+    w, sup = active()
+    d = sup.step(replace(w.inputs(), heartbeats_seen=(("GUIDED", False), ("GUIDED", True))))
+    assert d.action == Action.NONE and sup.reason == "vehicle disarmed: stopped commanding"
+    # GUIDED granted and left again before a step saw it: the next request would take the vehicle back
+    w = World()
+    w.grant_modes = False
+    sup = Supervisor()
+    w.run(sup, 0.2)
+    assert sup.state == SupervisorState.ENGAGING and [m for _, m in w.requests] == ["GUIDED"]
+    d = sup.step(replace(w.inputs(), heartbeats_seen=(("GUIDED", True), ("LOITER", True))))
+    assert d.action == Action.NONE and sup.state == SupervisorState.STOPPED
+    assert "mode changed to LOITER by the pilot or a ground station" in sup.reason
+    w.run(sup, 3.0)
+    assert [m for _, m in w.requests] == ["GUIDED"]
+    # heartbeats that only repeat OFFBOARD/GUIDED change nothing
+    w, sup = active()
+    assert sup.step(replace(w.inputs(), heartbeats_seen=(("GUIDED", True),) * 3)).action == Action.COMMAND
+    with pytest.raises(RecordError, match=r"SupervisorInputs.heartbeats_seen: expected a tuple of \(mode, armed\)"):
+        replace(w.inputs(), heartbeats_seen=[("GUIDED", True)])
+
+
 def test_wait_for_pilot_mode_when_not_engaging():
     w = World("ardupilot", "LOITER")
     sup = Supervisor(SupervisorConfig(engage=False))

@@ -491,6 +491,26 @@ def test_other_system_ids_are_ignored(port):
             assert _until(link, lambda: sim1.mode == "GUIDED")
 
 
+def test_every_heartbeat_between_two_looks_is_kept_in_order(port):
+    # before: only the last heartbeat's mode and armed flag were kept, so a switch to LOITER and back to GUIDED (or a
+    # disarm and re-arm) that arrived between two supervisor steps left no trace
+    with MavlinkLink(MavlinkConfig(url=f"udpin:127.0.0.1:{port}")) as link:
+        ap = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
+        try:
+            ml = mavutil.mavlink
+            for custom, armed in ((4, True), (5, True), (4, True), (4, False), (4, True)):  # GUIDED, LOITER, ...
+                ap.mav.heartbeat_send(ml.MAV_TYPE_QUADROTOR, ml.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                      89 | (ml.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0), custom, ml.MAV_STATE_ACTIVE)
+            time.sleep(0.1)
+            link.poll()  # all five in one poll
+        finally:
+            ap.close()
+        assert (link.mode, link.armed) == ("GUIDED", True)
+        assert link.take_heartbeats() == (("GUIDED", True), ("LOITER", True), ("GUIDED", True), ("GUIDED", False),
+                                          ("GUIDED", True))
+        assert link.take_heartbeats() == ()
+
+
 def test_arming_needs_the_explicit_option(port):
     with MavlinkLink(MavlinkConfig(url=f"udpin:127.0.0.1:{port}")) as link, AutopilotSim("arducopter", port,
                                                                                           armed=False) as sim:
