@@ -750,12 +750,50 @@ class LiveApp:
                     self.on_tick(self, now)
                 self._wait(min(next_tick, now + 5_000_000) - self.clock_ns())
         except KeyboardInterrupt:
+            self._hand_over("interrupted")
             self._event(self.clock_ns(), "interrupted")
+        except BaseException as err:
+            self._hand_over(f"{type(err).__name__}: {err}".splitlines()[0])
+            raise
         self.report.supervisor_history = list(self.supervisor.history)
         self.report.first_hold_ns = self.supervisor.first_hold_ns
         self.report.stopped_ns = self.supervisor.stopped_ns
         self.report.counters = self._counters()
         return self.report
+
+    def _hand_over(self, why: str) -> None:
+        """The loop ends abnormally (an error: a worker died, the VN-200 was unplugged, the recording failed; or
+        Ctrl-C) while the companion commands the vehicle: send zero velocity and ask for the position-hold mode, as
+        the supervisor's failsafe does. Without it the autopilot flew the last setpoint on until its own timeout
+        (ArduCopter GUID_TIMEOUT 3 s, PX4 COM_OF_LOSS_T 1 s) with nothing sensing for it. Each part is tried on its
+        own: the link or the recording may be what failed."""
+        from saa_guidance.supervisor import SupervisorState
+
+        sup, link = self.supervisor, self.link
+        if sup is None or link is None or sup.state not in (SupervisorState.ACTIVE, SupervisorState.FAILSAFE):
+            return
+        mode = self.cfg.live.supervisor.hold_mode(link.kind)
+        done = []
+        try:
+            sp = link.send_velocity(np.zeros(3), 0.0)
+            self.report.setpoint_t_ns.append(sp.t_ns)
+            done.append("zero velocity sent")
+        except Exception:  # noqa: BLE001 - the link itself may be what failed; the mode request is still tried
+            pass
+        try:
+            link.request_mode(mode)
+            self.report.mode_requests.append((self.clock_ns(), mode))
+            done.append(f"{mode} asked for")
+        except Exception:  # noqa: BLE001 - as above
+            pass
+        text = (f"session ended while commanding ({why}): " + (", ".join(done) or "nothing could be sent")
+                + "; stopped commanding")
+        t = self.clock_ns()
+        self.report.events.append((t, text))
+        try:
+            self._rec_json("events", t, {"t_ns": t, "event": text})
+        except Exception:  # noqa: BLE001 - a failed recording: the report has it
+            pass
 
     def _wait(self, dt_ns: int) -> None:
         if dt_ns <= 0:

@@ -377,3 +377,43 @@ def test_camera_frames_reach_the_perception_worker_with_their_poses(tmp_path):
         assert c["judged"] >= c["confirmed"] >= 0
     finally:
         r.close()
+
+
+def test_a_worker_that_dies_while_commanding_leaves_the_vehicle_holding():
+    """Before: a perception worker that died (or any error out of the loop: the VN-200 unplugged, the recording's
+    disk full) ended the session at once with the last setpoint standing, so ArduCopter flew it on for GUID_TIMEOUT
+    (3 s) with nothing sensing for it, then hovered in GUIDED. Now zero velocity goes out and LOITER is asked for
+    before the error ends the session."""
+    from eval.live import LiveError
+
+    r = Rig("arducopter", pipeline={"mission_waypoints_m": [[20.0, 0.0, 0.0]]},
+            guidance={"follower": {"min_speed_for_heading_mps": 100.0}})
+    marks: dict = {}
+
+    def tick(app, now):
+        marks.setdefault("t0", now)
+        d = app.last_decision
+        if "active" not in marks and d is not None and str(d.state) == "active":
+            marks["active"] = now
+        if "active" in marks and "kill" not in marks and now - marks["active"] > 2.5e9:
+            marks["speed"] = float(np.hypot(*r.sim.query()["velocity_enu_mps"][:2]))
+            marks["kill"] = now
+            app.perc_worker.proc.kill()  # our own child, by handle
+        if now - marks["t0"] > 40e9:
+            app.stop()
+
+    try:
+        r.app.on_tick = tick
+        with pytest.raises(LiveError, match="perception worker died"):
+            r.app.run(duration_s=40.0)
+        assert "kill" in marks and marks["speed"] > 0.5, marks  # it was flying the mission
+        ev = [e for _, e in r.app.report.events if e.startswith("session ended while commanding")]
+        assert ev == ["session ended while commanding (LiveError: perception worker died (exit code -9)): zero "
+                      "velocity sent, LOITER asked for; stopped commanding"], r.app.report.events
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end and r.sim.query()["mode"] != "LOITER":
+            time.sleep(0.05)
+        q = r.sim.query()
+        assert q["mode"] == "LOITER" and not q["following"], q["mode"]
+    finally:
+        r.close()
