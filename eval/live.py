@@ -513,6 +513,7 @@ class LiveApp:
         self.last_decision = None
         self.last_guidance = None
         self._link_lost: str | None = None
+        self._n_lost_seen = 0  # the link's n_lost at the last look
         self.errors: list[str] = []
 
     # ----------------------------------------------------------------------------------------------- life cycle
@@ -634,6 +635,7 @@ class LiveApp:
             self.link.close()
         self.link = MavlinkLink(self.cfg.live.mavlink, self.clock_ns, on_message=self._on_mavlink).open()
         # another autopilot: its clock and its frame are its own
+        self._n_lost_seen = 0
         self._ap_clock = BootClockMap()
         self.alignment = HeadingAlignment(self.cfg.live.alignment)
         self._offset_seen = None
@@ -714,6 +716,7 @@ class LiveApp:
         self._camera_counts_base = dict(self._camera_worker_counts)
         self.supervisor = Supervisor(self.cfg.live.supervisor)
         self.link.take_heartbeats()  # those of an earlier session or between sessions are not this one's
+        self._n_lost_seen = self.link.n_lost  # (and so are the link's losses)
         self.guidance = None
         self.nav_origin = None  # set when the supervisor first has control (the mission is relative to it)
         if self.link.heartbeat is None:
@@ -882,6 +885,16 @@ class LiveApp:
         if lost != self._link_lost:
             self._event(now, f"autopilot link {lost}: reconnecting" if lost else "autopilot link reconnected")
             self._link_lost = lost
+
+    def _link_lost_since(self) -> str | None:
+        """Why the autopilot link is down, or was lost since the last look (a tcp link reopened meanwhile: within
+        the heartbeat timeout the supervisor would not have noticed); None when it has not been."""
+        n = getattr(self.link, "n_lost", 0)
+        lost = getattr(self.link, "lost", None)
+        if n != self._n_lost_seen:
+            self._n_lost_seen = n
+            return lost or f"{getattr(self.link, 'last_lost', None) or 'lost'} (reconnected)"
+        return lost
 
     def _event(self, t_ns: int, text: str) -> None:
         self.report.events.append((t_ns, text))
@@ -1104,6 +1117,7 @@ class LiveApp:
             setpoint_enu_mps=None if g_out is None else g_out.velocity_enu_mps,
             yaw_rate_radps=0.0 if g_out is None else g_out.yaw_rate_radps, nav_reason=why,
             landed_state=getattr(link, "landed_state", None), heartbeats_seen=link.take_heartbeats(),
+            link_lost=self._link_lost_since(),
         )
         d = self.supervisor.step(x)
         self.last_decision = d

@@ -716,6 +716,8 @@ class MavlinkLink:
         self.rejected_signatures = 0
         # a tcp link the autopilot side closed: why, while it is down (reconnected quietly, once a second)
         self.lost: str | None = None
+        self.n_lost = 0  # times it was lost (a reconnect within one look of the loop leaves this behind)
+        self.last_lost: str | None = None  # why it was lost the last time
         self._reconnect_at_ns = 0
 
     # ------------------------------------------------------------------ life cycle
@@ -768,11 +770,13 @@ class MavlinkLink:
     def _watch_tcp(self, conn) -> None:
         """pymavlink prints "EOF on TCP socket" / "Connection reset ..." on every read of a closed tcp link, and its
         socket then stays readable (the live loop's select() would spin). Instead: close the socket, note why, and
-        let :meth:`poll` reconnect once a second. The heartbeat goes stale meanwhile, which the supervisor treats
-        as a lost autopilot (it stops commanding for good)."""
+        let :meth:`poll` reconnect once a second. The live loop tells the supervisor (``n_lost``), which stops
+        commanding for good, also when the link is back before the heartbeat timeout."""
 
         def lost(why: str) -> None:
-            self.lost = why
+            if self.lost is None:
+                self.n_lost += 1
+            self.lost = self.last_lost = why
             if conn.port is not None:
                 conn.port.close()
                 conn.port = None

@@ -16,8 +16,8 @@ States::
                                                                                position-hold mode (PX4 AUTO.LOITER or
                                                                                POSCTL, ArduCopter LOITER or BRAKE)
     STOPPED    terminal: the mode left OFFBOARD/GUIDED (a pilot, a ground   -> send nothing, ever again
-               station, or our own hold request), the heartbeat was lost
-               for > 2 s, the vehicle disarmed, OFFBOARD/GUIDED was refused, or
+               station, or our own hold request), the link was lost (a tcp
+               link closed, also when reopened) or the heartbeat for > 2 s, the vehicle disarmed, OFFBOARD/GUIDED was refused, or
                the mode changed to another while it was being asked for
 
 Pilot authority: once the vehicle has been in OFFBOARD/GUIDED, any mode other than those stops commanding at once
@@ -139,6 +139,9 @@ class SupervisorInputs:
     # (mode, armed) of every autopilot heartbeat since the previous step, oldest first: several arrive between two
     # steps when the loop stalls or a switch is flicked and back, and the last one alone would hide the mode left
     heartbeats_seen: tuple[tuple[str, bool], ...] = ()
+    # why the link to the autopilot is down, or was lost since the previous step (a tcp link closed by the other end
+    # and reopened); None: it has not been
+    link_lost: str | None = None
 
     def __post_init__(self) -> None:
         # The last gate before MAVLink: a NaN or mis-shaped setpoint was sent as it was, a float t_ns truncated, and
@@ -161,6 +164,9 @@ class SupervisorInputs:
                 for h in self.heartbeats_seen):
             raise RecordError(f"SupervisorInputs.heartbeats_seen: expected a tuple of (mode, armed) pairs, got "
                               f"{self.heartbeats_seen!r}")
+        if self.link_lost is not None and not isinstance(self.link_lost, str):
+            raise RecordError(f"SupervisorInputs.link_lost: expected why (a str) or None, got "
+                              f"{type(self.link_lost).__name__}")
         try:
             yaw_ok = np.isfinite(float(self.yaw_rate_radps))
         except (TypeError, ValueError):
@@ -265,8 +271,11 @@ class Supervisor:
             left_mode = x.autopilot_mode
 
         if self.state != SupervisorState.STOPPED and self.state != SupervisorState.WAITING:
-            # the link: a heartbeat older than the limit ends commanding for good
-            if x.heartbeat_last_ns is None or t - x.heartbeat_last_ns > c.heartbeat_timeout_s * 1e9:
+            # the link: lost (even when reopened within the heartbeat timeout), or a heartbeat older than the limit,
+            # ends commanding for good
+            if x.link_lost is not None:
+                self._go(t, SupervisorState.STOPPED, f"autopilot link {x.link_lost}: stopped commanding", events)
+            elif x.heartbeat_last_ns is None or t - x.heartbeat_last_ns > c.heartbeat_timeout_s * 1e9:
                 age = math.inf if x.heartbeat_last_ns is None else (t - x.heartbeat_last_ns) / 1e9
                 self._go(t, SupervisorState.STOPPED, f"autopilot heartbeat lost ({age:.2f} s > "
                          f"{c.heartbeat_timeout_s:g} s): stopped commanding", events)

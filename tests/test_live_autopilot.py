@@ -417,3 +417,39 @@ def test_a_worker_that_dies_while_commanding_leaves_the_vehicle_holding():
         assert q["mode"] == "LOITER" and not q["following"], q["mode"]
     finally:
         r.close()
+
+
+def test_a_tcp_link_lost_and_back_within_the_heartbeat_timeout_stops_commanding():
+    """The autopilot's TCP server (mavlink-router, a telemetry bridge) closes the link and is back before the
+    heartbeat timeout, the vehicle still in GUIDED. Before: the link reopened quietly and the supervisor, whose only
+    link check was the heartbeat's age, went on commanding, where README says commanding stays stopped. Now the
+    loss itself stops it for good. (The heartbeat timeout is widened here so that the gap cannot decide.)"""
+    from autopilot_sim import free_tcp_port
+
+    r = Rig("arducopter", heartbeat_timeout_s=8.0)
+    tport = free_tcp_port()
+    sims = [SimProcess("arducopter", 0, url=f"tcpin:127.0.0.1:{tport}").start()]
+    try:
+        r.sim.stop()
+        time.sleep(1.0)  # listening before the companion connects
+        r.app.reconnect(MavlinkConfig(url=f"tcp:127.0.0.1:{tport}"))
+
+        def fault():
+            sims[0].stop()  # the link closes; the same vehicle is back a moment later, still in GUIDED
+            sims.append(SimProcess("arducopter", 0, url=f"tcpin:127.0.0.1:{tport}", start_mode="GUIDED").start())
+            return time.monotonic()
+
+        rep, m = r.session(fault=fault, after_s=5.0)
+        t_cut = int(m["fault_info"] * 1e9)
+        events = [e for t, e in rep.events if t > t_cut]
+        assert any(e == "autopilot link reconnected" for e in events), rep.events
+        stops = [(t, why) for t, s, why in rep.supervisor_history if s == "stopped"]
+        assert stops and stops[0][1] in ("autopilot link closed by the other end: stopped commanding",
+                                         "autopilot link reset by the other end: stopped commanding"), stops
+        assert stops[0][0] - t_cut < 1.0e9 and _holds_after(rep, stops[0][0]) == []
+        q = sims[-1].query()
+        assert q["mode"] == "GUIDED" and q["setpoints"] == []  # the vehicle back on the link got nothing
+    finally:
+        for s in sims:
+            s.stop()
+        r.close()

@@ -154,6 +154,17 @@ def test_heartbeat_lost_stops_commanding_and_reports():
     assert all(d.action == Action.NONE for d in w.run(sup, 2.0))
 
 
+def test_a_lost_link_stops_commanding_even_when_back_within_the_heartbeat_timeout():
+    # before: only the heartbeat's age was looked at, so a tcp link closed and reopened within 2 s went unnoticed
+    w, sup = active()
+    d = sup.step(replace(w.inputs(), link_lost="closed by the other end (reconnected)"))
+    assert d.action == Action.NONE and sup.state == SupervisorState.STOPPED
+    assert sup.reason == "autopilot link closed by the other end (reconnected): stopped commanding"
+    assert all(d.action == Action.NONE for d in w.run(sup, 3.0)) and [m for _, m in w.requests] == ["GUIDED"]
+    with pytest.raises(RecordError, match="SupervisorInputs.link_lost: expected why"):
+        replace(w.inputs(), link_lost=True)
+
+
 def test_pilot_mode_change_stops_at_once_and_never_takes_control_back():
     w, sup = active()
     w.mode = "LOITER"  # the pilot flips the switch

@@ -408,11 +408,12 @@ def test_a_tcp_link_closed_by_the_autopilot_goes_quiet_and_reconnects(capfd):
             link.send_velocity([0.0, 0.0, 0.0], 0.0)  # dropped while the link is down, without an error
             time.sleep(0.02)
         assert link.lost in ("closed by the other end", "reset by the other end") and link.fileno() is None
+        assert link.n_lost == 1 and link.last_lost == link.lost  # one loss, however many reads saw it
         hb = link.last_heartbeat_ns
         sim = AutopilotSim("arducopter", 0, url=f"tcpin:127.0.0.1:{tport}").start()  # the server is back
         try:
             assert _until(link, lambda: link.lost is None and link.last_heartbeat_ns > hb, timeout_s=5.0)
-            assert link.fileno() is not None
+            assert link.fileno() is not None and link.n_lost == 1 and link.last_lost is not None
         finally:
             sim.stop()
     assert capfd.readouterr().out == ""
