@@ -283,6 +283,7 @@ class Supervisor:
             elif left_mode is not None:
                 back = f" (and back to {x.autopilot_mode})" if in_command else ""
                 why = (f"hold mode {left_mode} engaged after failsafe" if self._hold_requested
+                       and left_mode == self._mode_requested
                        else f"mode changed to {left_mode}{back} by the pilot or a ground station")
                 self._go(t, SupervisorState.STOPPED, why + ": stopped commanding, not taking control back", events)
             elif self._was_in_command and (disarm_seen or x.armed is False and (self._armed_seen or not c.allow_arm)):

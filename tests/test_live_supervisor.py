@@ -130,6 +130,20 @@ def test_brake_and_posctl_can_be_the_hold_modes():
     assert w.requests[-1][1] == "POSCTL"
 
 
+def test_a_pilots_mode_during_a_failsafe_is_the_pilots_in_the_log():
+    # before: once the hold mode had been asked for, any mode that showed was logged as "hold mode RTL engaged after
+    # failsafe", so the session's record put the pilot's own switch down to the companion
+    w, sup = active()
+    w.grant_modes = False  # LOITER is not granted (yet) ...
+    w.nav_ok = False
+    w.run(sup, 0.5)
+    assert [m for _, m in w.requests][-1] == "LOITER" and sup.state == SupervisorState.FAILSAFE
+    w.mode = "RTL"  # ... and the pilot chooses RTL
+    d = sup.step(w.inputs())
+    assert d.action == Action.NONE and sup.reason == ("mode changed to RTL by the pilot or a ground station: stopped "
+                                                      "commanding, not taking control back")
+
+
 def test_hold_mode_request_is_repeated_until_it_shows():
     w, sup = active()
     w.grant_modes = False
