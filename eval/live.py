@@ -295,6 +295,7 @@ class LiveReport:
     mode_requests: list[tuple[int, str]] = field(default_factory=list)
     first_hold_ns: int | None = None
     stopped_ns: int | None = None
+    setpoints_limited: int = 0  # guidance setpoints cut to guidance.limits before sending (LiveApp._within_limits)
     n_scans: int = 0
     n_imu: int = 0
     n_nav_states: int = 0
@@ -820,6 +821,7 @@ class LiveApp:
                           rate_hz=round(self.vn.stats.rate_hz(), 2)) if self.vn else {},
             "mavlink_ignored": {f"{k[0]}:{k[1]}": v for k, v in self.link.decoder.ignored.items()} if self.link else {},
             "setpoints_sent": self.link.n_setpoints if self.link else 0,
+            "setpoints_limited": self.report.setpoints_limited,
             "rejected_signatures": self.link.rejected_signatures if self.link else 0,
             "recording_dropped": self.bag.dropped if self.bag else 0,
         }
@@ -1081,6 +1083,32 @@ class LiveApp:
             return False, f"heading to the autopilot's frame: {why}"
         return True, ""
 
+    def _within_limits(self, g_out, now: int):
+        """A guidance setpoint inside ``guidance.limits`` (speed, vertical speed, yaw rate) before it reaches the
+        supervisor and the autopilot. Guidance keeps its target inside them, but the lead it adds to its shaped
+        command while avoiding (``predictive.autopilot_lead_s`` x the command's acceleration) is not limited: at full
+        speed in a turn it reached 5.1 m/s against a 5.0 m/s limit. Setpoints cut here are counted (the session's
+        ``setpoints_limited``; the first one is an event)."""
+        from dataclasses import replace
+
+        from saa_guidance.follower import clip_velocity
+
+        if g_out is None:
+            return None
+        lim = self.cfg.guidance.limits
+        v = np.asarray(g_out.velocity_enu_mps, dtype=np.float64)
+        v_in = clip_velocity(v, lim)
+        yr = float(g_out.yaw_rate_radps)
+        yr_in = min(max(yr, -lim.max_yaw_rate_radps), lim.max_yaw_rate_radps)
+        if np.array_equal(v_in, v) and yr_in == yr:
+            return g_out
+        self.report.setpoints_limited += 1
+        if self.report.setpoints_limited == 1:
+            self._event(now, f"guidance setpoint {np.round(v, 2).tolist()} m/s, yaw rate {yr:.2f} rad/s cut to the "
+                        f"limits (guidance.limits: {lim.max_speed_mps:g} m/s, vertical {lim.max_vertical_speed_mps:g} "
+                        f"m/s, yaw rate {lim.max_yaw_rate_radps:g} rad/s); later ones are counted")
+        return replace(g_out, velocity_enu_mps=v_in, yaw_rate_radps=yr_in)
+
     def _control(self, now: int) -> None:
         from saa_guidance.guidance import GuidanceError, NavState
         from saa_guidance.supervisor import Action, SupervisorInputs, SupervisorState
@@ -1105,6 +1133,7 @@ class LiveApp:
             except GuidanceError as err:
                 self.errors.append(str(err))
                 g_out = None
+        g_out = self._within_limits(g_out, now)
         self.last_guidance = g_out
         healthy, why = self._nav_health(now)
         link = self.link

@@ -434,3 +434,56 @@ def test_a_partial_vn200_groups_mapping_that_lost_what_the_driver_reads_is_refus
         "    imu_groups:\n      common: [TimeStartup, Imu]\n")
     c = load_config(tmp_path / "ok.yaml")
     assert c.live.vn200.imu_groups == {"common": ["TimeStartup", "Imu"]} and c.live.vn200.gnss_rate_hz is None
+
+
+def test_setpoints_beyond_the_guidance_limits_are_cut_before_the_autopilot():
+    # before: the lead guidance adds to its shaped command while avoiding (autopilot_lead_s x the command's
+    # acceleration) went to the autopilot unlimited: 5.11 m/s in a full-speed turn against max_speed_mps 5.0
+    import types
+
+    from eval.live import LiveApp
+    from saa_guidance.config import GuidanceConfig
+    from saa_guidance.follower import CommandShaper
+    from saa_guidance.guidance import GuidanceOutput, Reason
+    from saa_guidance.supervisor import Supervisor
+    from saa_nav.states import Health
+
+    g = GuidanceConfig()
+    shaper, peak = CommandShaper(g.limits), np.zeros(3)
+    for target in ([5.0, 0.0, 0.0], [0.0, 5.0, 0.0]):  # full speed east, then a turn north
+        for _ in range(100):
+            v = shaper.step(np.array(target), 0.05, g.predictive.autopilot_lead_s)
+            peak = v if np.linalg.norm(v) > np.linalg.norm(peak) else peak
+    assert np.linalg.norm(peak) > g.limits.max_speed_mps + 0.05  # what guidance can hand over
+
+    cfg = SaaConfig(live=LiveConfig(alignment={"mode": "none"}))
+    app = LiveApp(cfg)
+    now = 50_000_000_000
+    sent = []
+
+    def send_velocity(v, yr):
+        sent.append((np.asarray(v, dtype=float), yr))
+        return types.SimpleNamespace(t_ns=now, to_json=dict)
+
+    app.link = types.SimpleNamespace(kind="ardupilot", mode="GUIDED", armed=True, last_heartbeat_ns=now,
+                                     landed_state=None, lost=None, n_lost=0, take_heartbeats=tuple,
+                                     send_velocity=send_velocity)
+    app.supervisor = Supervisor(cfg.live.supervisor)
+    app.lidar_last_ns = app.imu_last_ns = now
+    app.nav_latest = types.SimpleNamespace(t_ns=now, health=Health.OK, position_m=np.zeros(3),
+                                           v_world_mps=np.zeros(3), T_world_body=np.eye(4))
+    out = iter([(peak, 0.9), (np.array([0.0, 0.0, -3.0]), -0.1), (np.array([1.0, 2.0, 0.5]), 0.2)])
+    app.guidance = types.SimpleNamespace(
+        step=lambda t, nav, tracks, t_tracks: GuidanceOutput(t, *next(out), Reason.AVOIDING, 0.0))
+    for k in range(3):
+        app._control(now + k * 50_000_000)
+    assert [str(app.supervisor.state)] == ["active"] and len(sent) == 3
+    (v0, yr0), (v1, yr1), (v2, yr2) = sent
+    assert np.linalg.norm(v0) == pytest.approx(g.limits.max_speed_mps) and yr0 == g.limits.max_yaw_rate_radps
+    np.testing.assert_allclose(v0 / np.linalg.norm(v0), peak / np.linalg.norm(peak))  # its direction kept
+    np.testing.assert_array_equal(v1, [0.0, 0.0, -g.limits.max_vertical_speed_mps])
+    np.testing.assert_array_equal(v2, [1.0, 2.0, 0.5])  # inside the limits: as guidance gave it
+    assert (yr1, yr2) == (-0.1, 0.2) and app.report.setpoints_limited == 2
+    assert [e for _, e in app.report.events if "cut to the limits" in e] == [
+        f"guidance setpoint {np.round(peak, 2).tolist()} m/s, yaw rate 0.90 rad/s cut to the limits (guidance.limits: "
+        "5 m/s, vertical 1.5 m/s, yaw rate 0.5 rad/s); later ones are counted"]
