@@ -395,8 +395,9 @@ def test_a_worker_that_dies_while_commanding_leaves_the_vehicle_holding():
         d = app.last_decision
         if "active" not in marks and d is not None and str(d.state) == "active":
             marks["active"] = now
-        if "active" in marks and "kill" not in marks and now - marks["active"] > 2.5e9:
-            marks["speed"] = float(np.hypot(*r.sim.query()["velocity_enu_mps"][:2]))
+        g = app.last_guidance
+        if "active" in marks and "kill" not in marks and g is not None and np.linalg.norm(g.velocity_enu_mps) > 0.5:
+            marks["speed"] = float(np.linalg.norm(g.velocity_enu_mps))  # flying the mission: killed now
             marks["kill"] = now
             app.perc_worker.proc.kill()  # our own child, by handle
         if now - marks["t0"] > 40e9:
@@ -439,10 +440,24 @@ def test_a_tcp_link_lost_and_back_within_the_heartbeat_timeout_stops_commanding(
             sims.append(SimProcess("arducopter", 0, url=f"tcpin:127.0.0.1:{tport}", start_mode="GUIDED").start())
             return time.monotonic()
 
-        rep, m = r.session(fault=fault, after_s=5.0)
-        t_cut = int(m["fault_info"] * 1e9)
-        events = [e for t, e in rep.events if t > t_cut]
-        assert any(e == "autopilot link reconnected" for e in events), rep.events
+        marks: dict = {}
+
+        def tick(app, now):  # as Rig.session, but on until the link has been back for 2.5 s (a new simulator
+            marks.setdefault("t0", now)  # process can take seconds to start on a loaded machine)
+            d = app.last_decision
+            if "active" not in marks and d is not None and str(d.state) == "active":
+                marks["active"] = now
+            if "active" in marks and "cut" not in marks and now - marks["active"] > 1.5e9:
+                marks["cut"] = int(fault() * 1e9)
+            if "cut" in marks and "back" not in marks and app.link.n_lost and app.link.lost is None:
+                marks["back"] = now
+            if ("back" in marks and now - marks["back"] > 2.5e9) or now - marks["t0"] > 60e9:
+                app.stop()
+
+        r.app.on_tick = tick
+        rep = r.app.run(duration_s=60.0)
+        assert "back" in marks, (marks, rep.events)
+        t_cut = marks["cut"]
         stops = [(t, why) for t, s, why in rep.supervisor_history if s == "stopped"]
         assert stops and stops[0][1] in ("autopilot link closed by the other end: stopped commanding",
                                          "autopilot link reset by the other end: stopped commanding"), stops
