@@ -827,7 +827,9 @@ class LiveApp:
         }
         return d
 
-    def _make_mission(self, origin: np.ndarray):
+    def _make_mission(self, origin: np.ndarray, offset_rad: float):
+        """The session's guidance: the mission's waypoints (offsets in the autopilot's ENU) from ``origin`` (world
+        frame), turned into the world frame by ``offset_rad``, the heading offset the caller found usable."""
         from saa_guidance.guidance import Guidance
         from saa_guidance.spline import CubicSplineTrajectory
 
@@ -836,7 +838,8 @@ class LiveApp:
         t0 = 0.0
         if wps:
             # the offsets are in the autopilot's ENU (east, north, up): into the world frame
-            back = -self.alignment.offset(self.clock_ns())[0]
+            # (the offset checked by the caller: asked again at a later time it may have become unusable)
+            back = -offset_rad
             W = np.vstack([origin, origin + np.array([HeadingAlignment.rotate(w, back) for w in wps])])
             mission = CubicSplineTrajectory.from_waypoints(W, g.cruise_speed_mps, t0_s=t0,
                                                            max_accel_mps2=g.limits.max_accel_mps2)
@@ -1113,12 +1116,13 @@ class LiveApp:
         from saa_guidance.guidance import GuidanceError, NavState
         from saa_guidance.supervisor import Action, SupervisorInputs, SupervisorState
 
+        offset_now = self.alignment.offset(now)[0]
         if (self.guidance is None and self.supervisor.state == SupervisorState.ACTIVE and self.nav_latest is not None
-                and self.alignment.offset(now)[0] is not None):
+                and offset_now is not None):
             # The mission starts where and when the companion has control. (It was made from the session's first
             # navigation state: on the ground for a session started before take-off, its clock running meanwhile.)
             self.nav_origin = np.array(self.nav_latest.position_m, dtype=float)
-            self._make_mission(self.nav_origin)
+            self._make_mission(self.nav_origin, offset_now)
             self._event(now, "mission started at the position where the companion took control: "
                         + ", ".join(f"{c:.2f}" for c in self.nav_origin) + " m (world ENU)")
         g_out = None

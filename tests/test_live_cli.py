@@ -487,3 +487,35 @@ def test_setpoints_beyond_the_guidance_limits_are_cut_before_the_autopilot():
     assert [e for _, e in app.report.events if "cut to the limits" in e] == [
         f"guidance setpoint {np.round(peak, 2).tolist()} m/s, yaw rate 0.90 rad/s cut to the limits (guidance.limits: "
         "5 m/s, vertical 1.5 m/s, yaw rate 0.5 rad/s); later ones are counted"]
+
+
+def test_the_mission_is_turned_by_the_heading_offset_found_usable_when_control_is_taken():
+    # before: the mission's waypoints were turned by the heading offset asked for again at a later clock reading;
+    # when that one had just become unusable (a pair leaving the 2 s window) the taking of control ended the session
+    # with "TypeError: bad operand type for unary -: 'NoneType'"
+    import math
+    import types
+
+    from eval.live import LiveApp
+    from saa_guidance.frames import HeadingAlignment
+    from saa_guidance.supervisor import Supervisor
+    from saa_nav.states import Health
+
+    cfg = SaaConfig(live=LiveConfig(pipeline={"mission_waypoints_m": [[10.0, 0.0, 0.0]]}))
+    app = LiveApp(cfg)
+    now = 50_000_000_000
+    app.alignment = types.SimpleNamespace(
+        enabled=True, offset=lambda t: (math.radians(30.0), "") if t in (now, now + 50_000_000) else
+        (None, "fewer than 5 pairs"))
+    app.link = types.SimpleNamespace(kind="ardupilot", mode="GUIDED", armed=True, last_heartbeat_ns=now,
+                                     landed_state=None, lost=None, n_lost=0, take_heartbeats=tuple,
+                                     send_velocity=lambda v, yr: types.SimpleNamespace(t_ns=now, to_json=dict))
+    app.supervisor = Supervisor(cfg.live.supervisor)
+    app.lidar_last_ns = app.imu_last_ns = now
+    app.nav_latest = types.SimpleNamespace(t_ns=now, health=Health.OK, position_m=np.array([1.0, 2.0, 3.0]),
+                                           v_world_mps=np.zeros(3), T_world_body=np.eye(4))
+    app._control(now)  # the supervisor takes control ...
+    app._control(now + 50_000_000)  # ... and the mission starts at the next step
+    assert str(app.supervisor.state) == "active" and app.guidance is not None
+    end = app.guidance.mission.sample(1e6)[0] - app.nav_origin
+    np.testing.assert_allclose(end, HeadingAlignment.rotate([10.0, 0.0, 0.0], -math.radians(30.0)), atol=1e-9)
