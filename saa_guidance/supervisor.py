@@ -17,17 +17,18 @@ States::
                                                                                POSCTL, ArduCopter LOITER or BRAKE)
     STOPPED    terminal: the mode left OFFBOARD/GUIDED (a pilot, a ground   -> send nothing, ever again
                station, or our own hold request), the link was lost (a tcp
-               link closed, also when reopened) or the heartbeat for > 2 s, the vehicle disarmed, OFFBOARD/GUIDED was refused, or
-               the mode changed to another while it was being asked for
+               link closed, also when reopened) or the heartbeat for > 2 s,
+               the vehicle disarmed, OFFBOARD/GUIDED was refused, or another
+               mode was chosen while OFFBOARD/GUIDED was being asked for
 
 Pilot authority: once the vehicle has been in OFFBOARD/GUIDED, any mode other than those stops commanding at once
 and for good, also one shown only by a heartbeat between two steps (``SupervisorInputs.heartbeats_seen``: a switch
-flicked to LOITER and back, a disarm and re-arm): the supervisor never asks for OFFBOARD/GUIDED again by itself (a new session is a restart). A mode
-change by anyone else after it first asked for OFFBOARD/GUIDED (and before that showed) stops it too: its next
-request would take the vehicle from whoever chose that mode. It never
-asks to arm unless ``allow_arm`` is set, and never for OFFBOARD/GUIDED on a disarmed vehicle without it. A vehicle
-that is not armed is only ever sent zero velocity; with ``allow_arm`` the supervisor asks once to arm, holds until
-the heartbeat shows it armed, and stops when it has not within ``arm_timeout_s``; a disarm after that stops it.
+flicked to LOITER and back, a disarm and re-arm): the supervisor never asks for OFFBOARD/GUIDED again by itself (a
+new session is a restart). A mode change by anyone else after it first asked for OFFBOARD/GUIDED (and before that
+showed) stops it too: its next request would take the vehicle from whoever chose that mode. It never asks to arm
+unless ``allow_arm`` is set, and never for OFFBOARD/GUIDED on a disarmed vehicle without it. A vehicle that is not
+armed is only ever sent zero velocity; with ``allow_arm`` the supervisor asks once to arm, holds until the heartbeat
+shows it armed, and stops when it has not within ``arm_timeout_s``; a disarm after that stops it.
 
 Take-off is the pilot's: while the autopilot reports the vehicle on the ground, taking off or landing
 (EXTENDED_SYS_STATE), the supervisor does not ask for OFFBOARD/GUIDED (ArduCopter ignores GUIDED velocity setpoints
@@ -324,11 +325,14 @@ class Supervisor:
                 self._was_in_command = True
                 self._go(t, SupervisorState.ACTIVE, f"autopilot in {x.autopilot_mode}", events)
             elif c.engage:
-                if self._t_engage_req is not None and x.autopilot_mode != self._mode_at_engage_req:
-                    # Someone else chose a mode after we asked (and before ours showed): the pilot's choice wins,
-                    # a retry of ours must not take the vehicle from them.
-                    self._go(t, SupervisorState.STOPPED, f"mode changed to {x.autopilot_mode} by the pilot or a "
-                             f"ground station while asking for {ENGAGE_MODE[kind]}: stopped, not asking again", events)
+                chosen = None if self._t_engage_req is None else next(
+                    (m for m in [*(m for m, _ in x.heartbeats_seen), x.autopilot_mode]
+                     if m != self._mode_at_engage_req), None)
+                if chosen is not None:
+                    # Someone else chose a mode after we asked (and before ours showed; also one only between two
+                    # steps): the pilot's choice wins, a retry of ours must not take the vehicle from them.
+                    self._go(t, SupervisorState.STOPPED, f"mode changed to {chosen} by the pilot or a ground station "
+                             f"while asking for {ENGAGE_MODE[kind]}: stopped, not asking again", events)
                 elif fault and t - self._t_first > c.startup_grace_s * 1e9:
                     self._go(t, SupervisorState.STOPPED, f"not engaging: {fault}", events)
                 elif self._t_engage_req is not None and t - self._t_engage_req > c.engage_timeout_s * 1e9:

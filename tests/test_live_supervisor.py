@@ -258,6 +258,13 @@ def test_a_mode_chosen_while_guided_is_being_asked_for_wins():
     w.grant_modes = True
     ds = w.run(sup, 6.0)
     assert [m for _, m in w.requests] == ["GUIDED"] and all(d.action == Action.NONE for d in ds)
+    # the same when the pilot's mode shows only between two steps (and the vehicle is back in the first one)
+    w = World()
+    w.grant_modes = False
+    sup = Supervisor()
+    w.run(sup, 0.2)
+    d = sup.step(replace(w.inputs(), heartbeats_seen=(("ALT_HOLD", True), ("LOITER", True))))
+    assert sup.state == SupervisorState.STOPPED and sup.reason.startswith("mode changed to ALT_HOLD by the pilot")
     # a mode change before anything was asked (waiting for the pilot to arm) is no reason to stop
     w = World(armed=False)
     sup = Supervisor()
