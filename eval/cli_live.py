@@ -317,7 +317,7 @@ def run_bench(con, recording: Path | None, autopilot: str, seconds: float, perce
                 marks["nav_bad"] = now
 
         app.on_tick = tick
-        rep = app.run(timeout_s)
+        rep = app.run(timeout_s, hand_over=False)  # scenarios follow each other (restore() in between)
         return rep, marks
 
     def restore():

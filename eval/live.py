@@ -704,9 +704,12 @@ class LiveApp:
         self._rec_json("lidar_position", t_ns, {"t_ns": t_ns, "packet_hex": data.hex()})
 
     # ----------------------------------------------------------------------------------------------------- loop
-    def run(self, duration_s: float | None = None) -> LiveReport:
+    def run(self, duration_s: float | None = None, *, hand_over: bool = True) -> LiveReport:
         """Connect to the autopilot and run the loop; returns the report (also on Ctrl-C). Each call is a new
-        session; ``stop()`` ends the current one."""
+        session; ``stop()`` ends the current one. A session that ends while commanding hands the vehicle over in
+        hold (zero velocity, the hold mode asked for: :meth:`_hand_over`); ``hand_over=False`` leaves it as it is at
+        the end of the duration or at ``stop()`` (sessions against the test simulator that follow each other), but
+        never on an error or Ctrl-C."""
         from saa_guidance.supervisor import Supervisor
 
         if self.link is None:
@@ -734,11 +737,13 @@ class LiveApp:
         t_start = self.clock_ns()
         t_end = None if duration_s is None else t_start + int(duration_s * 1e9)
         next_tick = t_start
+        ended = "stopped"
         try:
             while not self._stop:
                 now = t_iter = self.clock_ns()
                 cpu_iter = time.thread_time_ns()
                 if t_end is not None and now >= t_end:
+                    ended = f"its {duration_s:g} s are over"
                     break
                 self._poll_inputs(now)
                 now = self.clock_ns()
@@ -759,6 +764,9 @@ class LiveApp:
         except BaseException as err:
             self._hand_over(f"{type(err).__name__}: {err}".splitlines()[0])
             raise
+        else:
+            if hand_over:  # the end of the duration or stop(): not the last setpoint flown on until a timeout either
+                self._hand_over(ended)
         self.report.supervisor_history = list(self.supervisor.history)
         self.report.first_hold_ns = self.supervisor.first_hold_ns
         self.report.stopped_ns = self.supervisor.stopped_ns
@@ -766,9 +774,10 @@ class LiveApp:
         return self.report
 
     def _hand_over(self, why: str) -> None:
-        """The loop ends abnormally (an error: a worker died, the VN-200 was unplugged, the recording failed; or
-        Ctrl-C) while the companion commands the vehicle: send zero velocity and ask for the position-hold mode, as
-        the supervisor's failsafe does. Without it the autopilot flew the last setpoint on until its own timeout
+        """The session ends (its duration, stop(), an error: a worker died, the VN-200 was unplugged, the
+        recording failed; or Ctrl-C) while the companion commands the vehicle: send zero velocity and ask for the
+        position-hold mode, as the supervisor's failsafe does. Without it the autopilot flew the last setpoint on
+        until its own timeout
         (ArduCopter GUID_TIMEOUT 3 s, PX4 COM_OF_LOSS_T 1 s) with nothing sensing for it. Each part is tried on its
         own: the link or the recording may be what failed."""
         from saa_guidance.supervisor import SupervisorState

@@ -89,7 +89,9 @@ class Rig:
 
         self.app.on_tick = tick
         self.app._stop = False
-        rep = self.app.run(duration_s=timeout_s)
+        # (sessions follow each other here: the vehicle is left as the session ends; the hand-over at the end is
+        # test_a_session_that_ends_while_commanding_hands_the_vehicle_over_in_hold)
+        rep = self.app.run(duration_s=timeout_s, hand_over=False)
         assert "active" in marks, f"never engaged: {rep.events}"
         return rep, marks
 
@@ -198,7 +200,7 @@ def test_guided_waits_for_the_vehicle_in_the_air_and_the_mission_starts_there(ri
 
     rig.app.on_tick = tick
     rig.app._stop = False
-    rep = rig.app.run(duration_s=40.0)
+    rep = rig.app.run(duration_s=40.0, hand_over=False)
     assert "active" in marks, rep.events
     guided = [t for t, m in rep.mode_requests if m == "GUIDED"]
     assert guided and guided[0] > marks["air"], (guided, marks)
@@ -206,6 +208,33 @@ def test_guided_waits_for_the_vehicle_in_the_air_and_the_mission_starts_there(ri
                "it to be in the air before asking for GUIDED" for _, _, r in rep.supervisor_history)
     starts = [t for t, e in rep.events if e.startswith("mission started at the position where the companion took")]
     assert len(starts) == 1 and starts[0] >= marks["active"]
+    rig.restore()
+
+
+def test_a_session_that_ends_while_commanding_hands_the_vehicle_over_in_hold(rig):
+    """Before: a session that ended while commanding (saa live --duration, stop()) left the last setpoint standing:
+    ArduCopter flew it on for GUID_TIMEOUT (3 s) and then hovered in GUIDED with nobody commanding. Now zero
+    velocity goes out and LOITER is asked for."""
+    marks: dict = {}
+
+    def tick(app, now):
+        marks.setdefault("t0", now)
+        d = app.last_decision
+        if "active" not in marks and d is not None and str(d.state) == "active":
+            marks["active"] = now
+        if ("active" in marks and now - marks["active"] > 1.5e9) or now - marks["t0"] > 40e9:
+            app.stop()
+
+    rig.app.on_tick = tick
+    rep = rig.app.run(duration_s=40.0)
+    assert "active" in marks, rep.events
+    assert [e for _, e in rep.events if e.startswith("session ended")] == [
+        "session ended while commanding (stopped): zero velocity sent, LOITER asked for; stopped commanding"]
+    assert rep.mode_requests[-1][1] == "LOITER"
+    t_end = time.monotonic() + 3.0
+    while time.monotonic() < t_end and rig.sim.query()["mode"] != "LOITER":
+        time.sleep(0.05)
+    assert rig.sim.query()["mode"] == "LOITER"
     rig.restore()
 
 
