@@ -96,7 +96,7 @@ class Recording(abc.ABC):
         self._closed = True
 
     def _check_open(self) -> None:
-        if getattr(self, "_closed", False):
+        if self._closed:
             raise ReaderError(f"{self.path}: recording is closed")
 
     def __enter__(self) -> Recording:

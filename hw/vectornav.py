@@ -222,6 +222,9 @@ def _key_table() -> dict[str, tuple[int, int, int, str]]:
 _KEYS = _key_table()
 
 
+TIME_KEYS = ("time.TimeStartup", "common.TimeStartup", "time.TimeGps", "common.TimeGps")  # a packet's time, in order
+
+
 @dataclass(frozen=True)
 class VnPacket:
     """One decoded binary packet. ``fields`` maps 'group.Name' (e.g. 'imu.Accel', 'time.TimeStartup') to a number
@@ -250,7 +253,7 @@ class VnPacket:
     @property
     def t_ns(self) -> int | None:
         """The packet time (module docstring): TimeStartup, else GPS time, else None."""
-        for k in ("time.TimeStartup", "common.TimeStartup", "time.TimeGps", "common.TimeGps"):
+        for k in TIME_KEYS:
             if k in self.fields:
                 return int(self.fields[k])
         if "time.GpsTow" in self.fields and "time.GpsWeek" in self.fields:
@@ -604,6 +607,17 @@ _GNSS_STATUS = {2: GnssStatus.FIX, 3: GnssStatus.FIX, 4: GnssStatus.SBAS_FIX, 7:
                 8: GnssStatus.GBAS_FIX}  # fmt: skip
 
 
+def imu_pairs(imu_source: str) -> tuple[tuple[str, str], ...]:
+    """The (accelerometer, gyro) field keys an IMU sample is made of, in order of preference, for ``imu_source``."""
+    comp = (("imu.Accel", "imu.AngularRate"), ("common.Accel", "common.AngularRate"))
+    uncomp = (("imu.UncompAccel", "imu.UncompGyro"), ("common.UncompAccel", "common.UncompGyro"))
+    if imu_source == "compensated":
+        return comp + uncomp
+    if imu_source == "uncompensated":
+        return uncomp
+    raise ConfigError(f"imu_source must be 'compensated' or 'uncompensated', got {imu_source!r}")
+
+
 def packet_to_records(
     pkt: VnPacket, imu_source: str = "compensated", skipped: SkipCounter | None = None
 ) -> list[tuple[str, Record]]:
@@ -620,14 +634,7 @@ def packet_to_records(
         return []
     f = pkt.fields
     out: list[tuple[str, Record]] = []
-    comp = (("imu.Accel", "imu.AngularRate"), ("common.Accel", "common.AngularRate"))
-    uncomp = (("imu.UncompAccel", "imu.UncompGyro"), ("common.UncompAccel", "common.UncompGyro"))
-    if imu_source == "compensated":
-        order = comp + uncomp
-    elif imu_source == "uncompensated":
-        order = uncomp
-    else:
-        raise ConfigError(f"imu_source must be 'compensated' or 'uncompensated', got {imu_source!r}")
+    order = imu_pairs(imu_source)
     for ka, kg in order:
         if ka in f and kg in f:
             q = None

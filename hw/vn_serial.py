@@ -38,18 +38,25 @@ class VnSerialError(ReaderError):
     """The VN-200 serial port could not be opened, configured or read."""
 
 
+def _group_fields(gname: str) -> dict | None:
+    """Field name -> field of the VectorNav binary group ``gname``; None for an unknown group."""
+    from hw.vectornav import GROUPS
+
+    for name, fields in GROUPS:
+        if name == gname:
+            return {fd.name: fd for fd in fields.values()}
+    return None
+
+
 def packet_bytes(groups: dict[str, list[str]]) -> int:
     """Size on the wire (bytes) of a binary packet with these fixed-size fields."""
     import struct
 
-    from hw.vectornav import GROUPS
-
-    index = {name: i for i, (name, _) in enumerate(GROUPS)}
     n = 2 + 2  # sync + group byte, CRC
     for gname, names in groups.items():
-        if gname not in index:
+        table = _group_fields(gname)
+        if table is None:
             raise ConfigError(f"unknown VectorNav group {gname!r}")
-        table = {fd.name: fd for fd in GROUPS[index[gname]][1].values()}
         n += 2
         for name in names:
             if name not in table or not table[name].fmt:
@@ -58,37 +65,30 @@ def packet_bytes(groups: dict[str, list[str]]) -> int:
     return n
 
 
-_TIME_KEYS = ("time.TimeStartup", "common.TimeStartup", "time.TimeGps", "common.TimeGps")
-
-
 def _output_keys(groups: dict[str, list[str]]) -> set[str]:
     """The 'group.Name' keys a packet of these groups decodes to (a compound field gives its parts)."""
-    from hw.vectornav import GROUPS
-
-    index = {name: i for i, (name, _) in enumerate(GROUPS)}
     keys: set[str] = set()
     for gname, names in groups.items():
-        if gname not in index:
-            continue  # packet_bytes names it
-        table = {fd.name: fd for fd in GROUPS[index[gname]][1].values()}
-        for name in names:
-            fd = table.get(name)
-            if fd is not None:
-                keys.update(f"{gname}.{p}" for p, _, _ in fd.parts) if fd.parts else keys.add(f"{gname}.{name}")
+        table = _group_fields(gname) or {}  # an unknown group: packet_bytes names it
+        for fd in (table[n] for n in names if n in table):
+            if fd.parts:
+                keys.update(f"{gname}.{p}" for p, _, _ in fd.parts)
+            else:
+                keys.add(f"{gname}.{fd.name}")
     return keys
 
 
 def _missing_for_driver(groups: dict[str, list[str]], imu_source: str | None) -> list[str]:
     """What an output lacks for the driver to make records of it: a time field, and an accelerometer and gyro
     pair (IMU output, ``imu_source`` given) or a GNSS position (GNSS output)."""
+    from hw.vectornav import TIME_KEYS, imu_pairs
+
     keys = _output_keys(groups)
     missing = []
-    if not keys & set(_TIME_KEYS):
+    if not keys & set(TIME_KEYS):
         missing.append("a time field (time.TimeStartup, the driver's clock)")
     if imu_source is not None:
-        pairs = [("imu.UncompAccel", "imu.UncompGyro"), ("common.UncompAccel", "common.UncompGyro")]
-        if imu_source == "compensated":
-            pairs = [("imu.Accel", "imu.AngularRate"), ("common.Accel", "common.AngularRate"), *pairs]
+        pairs = imu_pairs(imu_source)
         if not any(a in keys and g in keys for a, g in pairs):
             missing.append(f"an accelerometer and gyro pair for imu_source {imu_source!r} (" +
                            ", ".join(f"{a}+{g.split('.')[1]}" for a, g in pairs) + ")")
