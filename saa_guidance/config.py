@@ -90,6 +90,15 @@ class FollowerConfig(_Strict):
     """Path following: v_cmd = v_d + k_p (p_d - p), shaped to the vehicle limits."""
 
     position_gain_per_s: float = Field(0.8, gt=0, le=5.0, description="k_p, 1/s")
+    feedforward_lead_s: float = Field(
+        0.5, ge=0, le=2.0,
+        description="t_ff in v_d + t_ff a_d: the command leads the mission's speed changes by about the autopilot's "
+        "velocity lag, s. 0.3 until session 27: the fitted ArduCopter lags more, and an ownship that arrived at the "
+        "end of its mission early (after passing fast) overshot the last waypoint by 0.5 m, off the path when the "
+        "encounter ended. Seed 7, 1000, predictive: the same NMACs, LoWC 412 -> 415, not back 38 -> 30, return p95 "
+        "13.5 -> 12.5 s, dev p95 7.60 -> 7.50 m; the field's return p95 11.8 -> 11.7 s; 60 unequipped flights: mean "
+        "max deviation at the corner 0.165 -> 0.111 m (0.7: 0.064 m, peak jerk 1.60 -> 2.07 m/s^3)",
+    )
     yaw_gain_per_s: float = Field(1.0, ge=0, description="yaw-rate gain towards the path heading, 1/s")
     min_speed_for_heading_mps: float = Field(0.3, ge=0, description="below this the heading is held")
 
@@ -299,6 +308,41 @@ class PredictiveConfig(_Strict):
     )
     pass_min_along_mps: float = Field(
         -0.5, description="pass_speed_boost_mps: boost only when every track moves along the path at least this fast, m/s"
+    )
+    yield_overtaking: bool = Field(
+        True,
+        description="yield to traffic overtaking from behind: while avoiding a track that moves along the path at "
+        "least yield_min_closing_mps faster than the mission and is not yet yield_pass_margin_m ahead of the "
+        "ownship, the search's reference is the mission velocity times yield_speed_scale (let it pass, instead of "
+        "running ahead of it for the rest of the encounter), the path-relative sidesteps are added at that slowed "
+        "speed, and each candidate pays yield_lane_weight x its mean squared shortfall of lateral distance from "
+        "the track's lane below the distance the probe needs (well clear with wc_buffer plus the sigma shrink); "
+        "the offset cost then counts only the offset beyond that distance. Session 27, seed 7, 1000 encounters, "
+        "with the follower's 0.5 s feed-forward lead, against off: the same 14 envelope and 212 NMACs, LoWC 415 -> "
+        "414, flights not back on the path 30 -> 15, return p95 12.5 -> 11.5 s (the field's 11.7), dev p95 7.50 -> "
+        "7.57 m (8.02). Before the start conditions (confirmed, behind, yield_start_range_m, yield_max_angle_deg) it "
+        "also yielded to turning and 30 deg crossing intruders: 3 new envelope NMACs (249, 492, 795); with "
+        "yield_speed_scale 0.3 instead of 0, 58 encounters over 11.8 s against 55 off",
+    )
+    yield_speed_scale: float = Field(
+        0.0, ge=0, le=1.0, description="yield_overtaking: along-path reference speed as a share of the mission's"
+    )
+    yield_min_closing_mps: float = Field(
+        0.3, ge=0, description="yield_overtaking: the track's along-path speed must exceed the mission's by this, m/s"
+    )
+    yield_pass_margin_m: float = Field(
+        4.0, ge=0, description="yield_overtaking: yielding ends once the track is this far ahead along the path, m"
+    )
+    yield_start_range_m: float = Field(
+        6.0, ge=0, description="yield_overtaking: yielding begins only for a confirmed track behind the ownship at "
+        "least this far (horizontal), m"
+    )
+    yield_max_angle_deg: float = Field(
+        15.0, ge=0, le=90.0,
+        description="yield_overtaking: yielding begins only for a track flying within this angle of the path direction"
+    )
+    yield_lane_weight: float = Field(
+        2.0, ge=0, description="yield_overtaking: weight per m^2 of the lateral shortfall from the track's lane"
     )
     handback_hover_check: bool = Field(
         True,

@@ -147,10 +147,10 @@ def _shape_channels(v: np.ndarray, a: np.ndarray, target: np.ndarray, a_max: flo
 class PathFollower:
     """Feed-forward + position-correction law onto a desired state (see module docstring)."""
 
-    def __init__(self, cfg: FollowerConfig, limits: VehicleLimits, feedforward_lead_s: float = 0.3) -> None:
+    def __init__(self, cfg: FollowerConfig, limits: VehicleLimits, feedforward_lead_s: float | None = None) -> None:
         self.cfg = cfg
         self.limits = limits
-        self.feedforward_lead_s = float(feedforward_lead_s)
+        self.feedforward_lead_s = float(cfg.feedforward_lead_s if feedforward_lead_s is None else feedforward_lead_s)
 
     def target(self, p_d, v_d, a_d, p) -> np.ndarray:
         """Unshaped velocity target (m/s) from the desired state (m, m/s, m/s^2) and the vehicle position (m)."""

@@ -22,6 +22,15 @@ plus ``pass_speed_boost_mps``: the intruder is passed quickly instead of trailed
 re-plan joins the mission where the ownship's own along-path speed carries it (``return_keep_speed``) and must keep
 well clear of each intruder also held where it is now (``handback_hover_check``): a coasting track's velocity jumps,
 and a return that turns into an intruder still beside or ahead waits until it is passed.
+
+Yielding (session 27). Traffic overtaking from behind along the path (``yield_overtaking``: a confirmed track behind
+the ownship, faster along the path than the mission, flying within ``yield_max_angle_deg`` of it) is let pass: the
+search's reference is the mission velocity slowed to ``yield_speed_scale`` (stopped, by default) and each candidate
+pays for staying in the intruder's lane (:func:`saa_guidance.predictive.choose_velocity`, ``yield_tracks``), so the
+ownship steps out of the lane, waits while the intruder goes by and hands back. Running ahead of it instead (the pass
+boost and the faster path candidates are conflict-free and cheap) never ends the encounter: the ownship ran to the
+end of its mission and had to step aside there with the intruder still behind. Once the intruder is past, no pass
+boost chases it and the hand-back's hover check leaves it out (:meth:`Guidance._departing`).
 """
 
 from __future__ import annotations
@@ -156,6 +165,7 @@ class Guidance:
         self._escape = False  # this step's command bypasses the guidance-side shaping (emergency escape)
         self._lead_gain = 0.0  # share of PredictiveConfig.autopilot_lead_s applied (faded in/out while avoiding)
         self._lag0_s = 0.0  # clock minus mission clock when the present avoidance began (the lag it adds, s)
+        self._yielded: set[int] = set()  # ids of the tracks yielded to in the present avoidance (yield_overtaking)
 
     # ------------------------------------------------------------------------------------------------- main
     def step(
@@ -425,9 +435,12 @@ class Guidance:
         self._pos_hist = {i: h for i, h in self._pos_hist.items() if i in live}
         return out
 
-    def _pass_velocity(self, v_d: np.ndarray, tracks: Sequence[TrackEstimate]) -> np.ndarray:
+    def _pass_velocity(self, v_d: np.ndarray, tracks: Sequence[TrackEstimate], t_ns: int | None = None,
+                       p: np.ndarray | None = None) -> np.ndarray:
         """The mission velocity ``v_d`` (m/s) sped up along itself by ``pass_speed_boost_mps`` (capped at
-        ``pass_max_speed_mps``) when no track comes at the ownship along the path or crosses it fast; else ``v_d``."""
+        ``pass_max_speed_mps``) when no track comes at the ownship along the path or crosses it fast; else ``v_d``.
+        With ``yield_overtaking`` (and the time ``t_ns`` and ownship position ``p``), also ``v_d`` while a track
+        ahead moves along the path faster than the mission: it is leaving, and chasing it never passes it."""
         pc = self.cfg.predictive
         sp = float(np.hypot(v_d[0], v_d[1]))
         if pc.pass_speed_boost_mps <= 0.0 or sp < 1e-6:
@@ -438,8 +451,63 @@ class Guidance:
             cross = float(np.hypot(*(tr.velocity_mps[:2] - along * u)))
             if along < pc.pass_min_along_mps or cross > pc.pass_max_cross_mps:
                 return v_d
+            if p is not None and self._departing(tr, t_ns, p, 0.0):
+                return v_d
         s_new = max(sp, min(sp + pc.pass_speed_boost_mps, pc.pass_max_speed_mps))
         return np.array([v_d[0] * s_new / sp, v_d[1] * s_new / sp, v_d[2]])
+
+    def _along(self, tr: TrackEstimate, t_ns: int, p: np.ndarray, v_d: np.ndarray):
+        """(mission speed m/s, the track's speed along the mission velocity ``v_d`` m/s, its speed across it m/s, how
+        far ahead of the ownship at ``p`` along it the track is now m), or None when the mission is not moving."""
+        sp = float(np.hypot(v_d[0], v_d[1]))
+        if sp < 1e-6:
+            return None
+        u = v_d[:2] / sp
+        along = float(tr.velocity_mps[:2] @ u)
+        return sp, along, float(np.hypot(*(tr.velocity_mps[:2] - along * u))), float((_carried(tr, t_ns) - p)[:2] @ u)
+
+    def _overtaking(self, tr: TrackEstimate, sp: float, along: float, cross: float) -> bool:
+        """``yield_overtaking``: the track moves along the path faster than the mission by ``yield_min_closing_mps``
+        (crossing it no faster than ``pass_max_cross_mps``); or it was yielded to in this avoidance and still passes a
+        yielding ownship (its velocity estimate jumps as detections drop out beside the ownship)."""
+        pc = self.cfg.predictive
+        if cross > pc.pass_max_cross_mps:
+            return False
+        if along >= sp + pc.yield_min_closing_mps:
+            return True
+        return tr.track_id in self._yielded and along >= pc.yield_speed_scale * sp + pc.yield_min_closing_mps
+
+    def _yield_tracks(self, t_ns: int, p: np.ndarray, v_d: np.ndarray,
+                      tracks: Sequence[TrackEstimate]) -> list[TrackEstimate]:
+        """The tracks overtaking the ownship from behind along the mission velocity ``v_d`` (m/s) that are not yet
+        ``yield_pass_margin_m`` ahead of the ownship at ``p`` (``PredictiveConfig.yield_overtaking``)."""
+        if not self.cfg.predictive.yield_overtaking:
+            return []
+        out = []
+        for tr in tracks:
+            a = self._along(tr, t_ns, p, v_d)
+            if a is None or a[3] >= self.cfg.predictive.yield_pass_margin_m or not self._overtaking(tr, *a[:3]):
+                continue
+            # Yielding begins only for a confirmed track still behind the ownship, at least yield_start_range_m away,
+            # flying within yield_max_angle_deg of the path direction: a turning or crossing intruder that moves
+            # along the path for a moment is not overtaking (a 30 deg crossing from behind is let cross by speed
+            # control), and one already close is best effort's, not a lane change's.
+            pc = self.cfg.predictive
+            r_h = float(np.hypot(*(_carried(tr, t_ns) - p)[:2]))
+            if tr.track_id in self._yielded or (
+                    tr.confirmed and a[3] < 0.0 and r_h >= pc.yield_start_range_m
+                    and a[2] <= np.tan(np.radians(pc.yield_max_angle_deg)) * a[1]):
+                out.append(tr)
+                self._yielded.add(tr.track_id)
+        return out
+
+    def _departing(self, tr: TrackEstimate, t_ns: int, p: np.ndarray, ahead_m: float) -> bool:
+        """``yield_overtaking``: the track was yielded to, has overtaken the ownship at ``p`` (m) and is at least
+        ``ahead_m`` ahead of it along the path, moving on (see :meth:`_overtaking`)."""
+        if not self.cfg.predictive.yield_overtaking or tr.track_id not in self._yielded:
+            return False
+        a = self._along(tr, t_ns, p, self.mission.sample(self.tau_s)[1])
+        return a is not None and a[3] >= ahead_m and self._overtaking(tr, *a[:3])
 
     def _cpa_pending(self, t_ns: int, p: np.ndarray, v_own: np.ndarray, tracks: Sequence[TrackEstimate],
                      miss_m: float, horizon_s: float | None = None) -> bool:
@@ -551,8 +619,14 @@ class Guidance:
         keep = taus >= commit
         m = probe_path_margin(path[keep], tracks, t_ns, taus[keep], self.cfg.volumes, pc, now_m=path[0])
         if pc.handback_hover_check:
-            hover = [_hovering(tr) for tr in tracks]
-            m = min(m, probe_path_margin(path[keep], hover, t_ns, taus[keep], self.cfg.volumes, pc, now_m=path[0]))
+            # An intruder that has overtaken and moves on is left out: held where it is, it sits on the path
+            # ahead, where every return joins, and the ownship waited off the path until it was out of sight.
+            # Should it stop, its track shows it and this probe's own prediction turns back to avoiding.
+            hover = [_hovering(tr) for tr in tracks
+                     if not self._departing(tr, t_ns, path[0], self.cfg.predictive.yield_pass_margin_m)]
+            if hover:
+                m = min(m, probe_path_margin(path[keep], hover, t_ns, taus[keep], self.cfg.volumes, pc,
+                                             now_m=path[0]))
         return m
 
     def _predictive(self, t_ns, dt, p, v, tracks) -> tuple[np.ndarray, Reason]:
@@ -588,11 +662,18 @@ class Guidance:
             # The previous choice (not the shaped command) anchors the jerk and commitment terms.
             prev = self.last_choice.velocity_mps if (avoiding and self.last_choice is not None) else self.shaper.v
             lat = self._actuation_latency_s(t_ns, tracks)
-            v_search = clip_velocity(self._pass_velocity(v_d, tracks), cfg.limits) if avoiding else v_nom
+            yielding = self._yield_tracks(t_ns, p, v_d, tracks) if avoiding else []
+            if yielding:
+                v_search = clip_velocity(np.array([v_d[0], v_d[1], 0.0]) * cfg.predictive.yield_speed_scale
+                                         + np.array([0.0, 0.0, v_d[2]]), cfg.limits)
+            else:
+                v_search = (clip_velocity(self._pass_velocity(v_d, tracks, t_ns, p), cfg.limits) if avoiding
+                            else v_nom)
             choice = choose_velocity(
                 t_ns, p, v, v_search, prev, tracks, lat, cfg.limits, cfg.volumes, cfg.predictive,
                 search_always=avoiding, path_ref=(p_d, v_d), v_pipeline_mps=self.shaper.v,
                 lag_s=max(self._clock_s - self.tau_s - self._lag0_s, 0.0) if avoiding else 0.0,
+                yield_tracks=yielding,
             )
             # The probe's inputs, for logs and the battery's hindsight check (eval.encounters).
             self.last_probe = (t_ns, p.copy(), np.array(v, dtype=np.float64), v_search, np.array(prev), lat)
@@ -604,6 +685,7 @@ class Guidance:
             if conflict:
                 self._mode, self._clear_s = Reason.AVOIDING, 0.0
                 self._lag0_s = self._clock_s - self.tau_s
+                self._yielded = set()
                 self._escape = self._escaping(choice)
                 return choice.velocity_mps, Reason.AVOIDING
             if self._off_path:  # finishing the hand-back on the mission spline itself

@@ -52,6 +52,11 @@ once (after the jerk ramp only): the latency is an assumption, and a turn back t
 that was clear only because the ownship "keeps drifting outwards for another 0.5 s" took a vehicle that answered
 sooner into well clear. The pass boost and the hand-back checks live in :class:`saa_guidance.guidance.Guidance`.
 
+Yielding (session 27). For tracks the ownship lets overtake it (``Guidance``, ``yield_overtaking``) the reference is
+the slowed mission velocity, sidesteps at that speed join the candidates, and J gains ``yield_lane_weight`` x the
+mean squared shortfall of the candidate's lateral distance from each such intruder below the distance the probe
+needs (well clear with ``wc_buffer`` plus the sigma shrink); the offset cost then counts only the offset beyond it.
+
 Unmeasured velocity (session 18, off). ``closing_k`` adds, for a track born on its latest detection (e.g. confirmed
 by the camera), a copy flying at the ownship at ``closing_k`` velocity sigmas (``Guidance._closing_hypotheses``);
 measured, it made escapes larger and NMACs no fewer, so it is off (see its description).
@@ -484,6 +489,27 @@ def _choose_offset(t_ns, p_m, v_mps, v_cmd_prev_mps, path_ref, tracks, taus, aft
     return first[k].copy(), float(worst[k]), offs[k].copy()
 
 
+def _lane_distance(tracks: Sequence[TrackEstimate], t_ns: int, taus_s: np.ndarray, volumes: AvoidanceVolumes,
+                   cfg: PredictiveConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Intruder hypotheses' predicted positions (H, T, 3) m and the lateral distance (H, T) m the probe needs from
+    each: well clear with the ``wc_buffer`` share plus the sigma shrink."""
+    mu, sh, _ = _intruder_bands(tracks, t_ns, taus_s, cfg)
+    return mu, volumes.well_clear_h_m * (1.0 + cfg.wc_buffer) + sh
+
+
+def _lane_cost(own_m: np.ndarray, mu_m: np.ndarray, need_m: np.ndarray, v_path_mps, cfg: PredictiveConfig) -> np.ndarray:
+    """``yield_lane_weight`` x the mean squared shortfall (K,) of each candidate path's (K, T, 3) lateral distance,
+    across the path direction ``v_path_mps``, from each yielded intruder (H, T, 3) below ``need_m`` (H, T), summed
+    over the intruders: running ahead of an overtaking intruder in its lane keeps well clear but never ends the
+    encounter, stepping out of the lane and letting it pass does."""
+    vd = np.asarray(v_path_mps, dtype=np.float64)
+    sp = float(np.hypot(vd[0], vd[1]))
+    n = np.array([-vd[1], vd[0], 0.0]) / sp if sp > 1e-6 else np.array([0.0, 1.0, 0.0])
+    lat = np.abs((own_m[:, None, :, :] - mu_m[None]) @ n)  # (K, H, T)
+    short = np.maximum(need_m[None] - lat, 0.0)
+    return cfg.yield_lane_weight * np.sum(np.mean(short**2, axis=2), axis=1)
+
+
 def choose_velocity(
     t_ns: int,
     p_m,
@@ -499,6 +525,7 @@ def choose_velocity(
     path_ref: tuple | None = None,
     v_pipeline_mps=None,
     lag_s: float = 0.0,
+    yield_tracks: Sequence[TrackEstimate] = (),
 ) -> AvoidanceChoice:
     """Least-deviating conflict-free velocity (m/s) for the ownship at ``p_m`` (m) moving at ``v_mps`` (m/s).
 
@@ -508,6 +535,9 @@ def choose_velocity(
     cost also counts each candidate's mean squared predicted offset from that path line (m^2) over the look-ahead,
     the cross-track deviation itself: a velocity cost alone ranks "run alongside the intruder at 1 m/s for 10 s"
     below "slow down for 3 s".
+    yield_tracks: tracks overtaking from behind that the ownship lets pass (``PredictiveConfig.yield_overtaking``;
+    ``v_nom_mps`` is then the slowed reference): sidesteps at the reference speed join the candidates, and each
+    candidate pays for its lateral shortfall from the tracks' lanes (see :func:`_lane_cost`).
     """
     taus = np.arange(0.0, cfg.lookahead_s + 1e-9, cfg.probe_dt_s)
     a_h, j_h, a_z, _ = limits.channel_limits()
@@ -548,6 +578,11 @@ def choose_velocity(
         cand = np.vstack([cand, along[:, None] * u + across])
     if path_ref is not None and cfg.path_candidates:
         cand = np.vstack([cand, path_candidates(p_m, path_ref, limits, cfg)])
+    lane_d = None
+    if yield_tracks and path_ref is not None:
+        if cfg.path_candidates and speed > 1e-6:  # the sidesteps at the slowed reference speed
+            cand = np.vstack([cand, path_candidates(p_m, (path_ref[0], v_nom), limits, cfg)])
+        lane_d = _lane_distance(yield_tracks, t_ns, taus, volumes, cfg)
     own = ownship_positions(p_m, v_mps, cand, taus, commit, a_h, a_z)
     dh, dv, sh, sv = _separations(own[:, after], tracks, t_ns, taus[after], cfg, w_probe)
     cost = candidate_cost(cand, v_nom, v_cmd_prev_mps, cfg, lag_s)
@@ -566,10 +601,13 @@ def choose_velocity(
             # head-on intruder it is conflict-free for any look-ahead and it retreated 20 m (offset_weight 2).
             back = np.minimum(along, 0.0) ** 2
         off2 = np.sum(d**2, axis=2) + back
-        if cfg.offset_deadband_m > 0.0:
+        band = cfg.offset_deadband_m if lane_d is None else max(cfg.offset_deadband_m, float(lane_d[1].max()))
+        if band > 0.0:
             # The offset any sidestep needs costs nothing; running far off (ahead of a crossing intruder) does.
-            off2 = np.maximum(np.sqrt(off2) - cfg.offset_deadband_m, 0.0) ** 2
+            off2 = np.maximum(np.sqrt(off2) - band, 0.0) ** 2
         cost = cost + cfg.offset_weight * np.mean(off2, axis=1)
+    if lane_d is not None:
+        cost = cost + _lane_cost(own[:, after], lane_d[0][:, after], lane_d[1][:, after], path_ref[1], cfg)
     m_wc = _margin(dh, dv, sh, sv, *wc)  # (K, T) well-clear margin after the command acts
     worst = relative_worst(m_wc, now)
     fast = cfg.timing_robust_share * latency_s + 0.5 * a_h / j_h

@@ -716,8 +716,10 @@ def test_the_offset_cost_lets_a_crossing_intruder_pass_instead_of_running_ahead_
         # The well-clear buffer (wc_buffer 0.15) costs a small sidestep (1.34 m at 0.5, 0.47 m at 2.0; 0.09 / 0.03 m
         # without it) and keeps the full well clear (4.44 / 4.75 m; 3.94 / 3.98 m without it). Session 7 (the
         # timing-robust probe): 1.48 / 0.44 m at 4.66 / 4.82 m. Session 10 (progress_weight 3 -> 7: slowing down
-        # costs more, so it sidesteps a little further instead): 2.05 / 1.05 m at 4.73 / 4.82 m.
-        assert np.abs(P2[:, 1]).max() < 2.5 and np.abs(P2[:, 2] - 10.0).max() < 0.5, pred
+        # costs more, so it sidesteps a little further instead): 2.05 / 1.05 m at 4.73 / 4.82 m. Session 27 (the
+        # follower's feed-forward lead 0.3 -> 0.5 s: it is up to speed sooner from the rest start, and meets the
+        # intruder a little earlier): 2.51 / 0.79 m at 4.60 / 4.82 m.
+        assert np.abs(P2[:, 1]).max() < 2.6 and np.abs(P2[:, 2] - 10.0).max() < 0.5, pred
         assert H2.min() > 4.0, pred
         assert P2[-1, 0] > 60.0, pred  # and it got on with the mission
     assert H0.min() > 3.9
@@ -867,3 +869,35 @@ def test_a_return_starting_at_the_speed_limit_is_not_stretched_to_the_longest_re
         assert out.reason in (Reason.RETURNING, Reason.FOLLOWING)
     assert times[5.01] < 8.0
     assert abs(times[5.01] - times[4.9]) < 1.0
+
+
+def test_yielding_lets_an_overtaking_intruder_pass_instead_of_running_ahead_of_it_to_the_mission_end():
+    # An intruder 14 m behind on the path, 1.2 m/s faster than the 1.5 m/s mission. Without yielding the ownship
+    # runs ahead of it (the pass boost and the faster path candidates keep it conflict-free) until the mission ends,
+    # and has to step aside there with the intruder still behind it.
+    P0, H0 = _fly_delayed({"yield_overtaking": False}, [-14.0, 0.3, 10.0], [2.7, 0.0, 0.0], 1.5, 40.0)
+    ahead0 = -14.0 + 2.7 * 39.9 - P0[-1, 0]
+    assert H0.min() > 4.0 and abs(P0[-1, 1]) > 4.0 and ahead0 < 4.0
+    # Yielding (the default), it steps out of the intruder's lane, stops while it passes and is back on the path
+    # within 20 s.
+    P, H = _fly_delayed({}, [-14.0, 0.3, 10.0], [2.7, 0.0, 0.0], 1.5, 40.0)
+    assert H.min() > 4.0
+    off = np.flatnonzero(np.abs(P[:, 1]) > 0.5)
+    assert off.size and off[-1] * 0.1 < 20.0 and abs(P[-1, 1]) < 0.1 and np.abs(P[:, 2] - 10.0).max() < 0.5
+    assert -14.0 + 2.7 * 39.9 - P[-1, 0] > 20.0  # the intruder is well ahead, gone on its way
+    assert np.abs(P[:, 1]).max() < 7.0
+
+
+def test_the_lane_cost_charges_only_the_shortfall_from_the_yielded_intruders_lane():
+    from saa_guidance.config import AvoidanceVolumes, PredictiveConfig
+    from saa_guidance.predictive import _lane_cost, _lane_distance
+
+    cfg = PredictiveConfig(yield_lane_weight=2.0)
+    taus = np.arange(0.0, 2.01, 0.5)
+    tr = _track([0.0, 0.0, 10.0], [2.0, 0.0, 0.0], sigma_p=0.0, sigma_v=0.0)
+    mu, need = _lane_distance([tr], 0, taus, AvoidanceVolumes(), cfg)
+    assert np.allclose(need, 4.0 * (1.0 + cfg.wc_buffer))  # no sigma: well clear with its buffer
+    # Candidate paths 0, 2 and 6 m beside the lane (along the path direction +x), anywhere along it.
+    own = np.stack([mu[0] + np.array([7.0, y, 0.0]) for y in (0.0, 2.0, 6.0)])
+    cost = _lane_cost(own, mu, need, [1.5, 0.0, 0.0], cfg)
+    assert np.allclose(cost, 2.0 * np.array([4.6**2, 2.6**2, 0.0]))
