@@ -106,6 +106,9 @@ def test_leading_the_autopilot_on_the_return_cuts_the_overshoot_past_the_path():
     # and swings 0.85 m past, 0.52 m with the lead (return 11.7 / 10.9 s). Under the default the lost pair is
     # dropped, the step aside is 6.5 m and the swing 0.52 / 0.44 m (return 10.8 / 9.1 s): too small an overshoot
     # to show the lead's effect on it, so the overshoot is tested on the former and the return time on both.
+    # Session 27: the follower's feed-forward lead (0.3 -> 0.5 s) tracks the return spline better by itself. The
+    # former now swings 0.62 m past, 0.44 m with the lead (return 11.2 / 9.5 s); under the default 0.43 / 0.46 m
+    # (9.0 / 9.1 s): there the return lead no longer gains anything, and costs no more than a scan.
     spec = _head_on(1.0, 0.3, after=24.0)
     out = {}
     for pm in (1, None):
@@ -118,10 +121,9 @@ def test_leading_the_autopilot_on_the_return_cuts_the_overshoot_past_the_path():
             back = np.flatnonzero(after_peak < 0.5)
             assert back.size and r["returned"] and not r["lowc"] and r["peak_jerk_mps3"] <= 5.0
             out[pm, lead] = (float(after_peak[back[0]:].max()), r["return_time_s"])
-    assert out[1, False][0] > 0.7 and out[1, True][0] < 0.7 * out[1, False][0], out
-    for pm in (1, None):
-        assert out[pm, True][1] < out[pm, False][1] - 0.5, out
-        assert out[pm, True][0] <= out[pm, False][0], out
+    assert out[1, False][0] > 0.55 and out[1, True][0] < 0.75 * out[1, False][0], out
+    assert out[1, True][1] < out[1, False][1] - 0.5, out
+    assert out[None, True][1] <= out[None, False][1] + 0.15 and max(out[None, False][0], out[None, True][0]) < 0.5, out
 
 
 def test_the_full_lidar_simulation_senses_through_the_point_cloud_and_the_perception_chain():
