@@ -341,6 +341,13 @@ class PredictiveConfig(_Strict):
         15.0, ge=0, le=90.0,
         description="yield_overtaking: yielding begins only for a track flying within this angle of the path direction"
     )
+    pass_lane: bool = Field(
+        False,
+        description="the yield_overtaking lane cost also for confirmed slower in-trail tracks the ownship overtakes "
+        "(hovering ones too). Off: session 27, predictive, against off: seed 7, 1000: return p95 11.5 -> 11.1 s, but "
+        "envelope NMACs 14 -> 15 (453 new, a real track: 3.45 -> 1.90 m), dev p95 7.57 -> 7.70 m; seed 11, 400: "
+        "12.6 -> 12.1 s, 11 -> 12 (252 new), dev p95 7.67 -> 8.04 m (the field's 7.74)",
+    )
     yield_lane_weight: float = Field(
         2.0, ge=0, description="yield_overtaking: weight per m^2 of the lateral shortfall from the track's lane"
     )

@@ -501,6 +501,22 @@ class Guidance:
                 self._yielded.add(tr.track_id)
         return out
 
+    def _passed_tracks(self, t_ns: int, p: np.ndarray, v_d: np.ndarray,
+                       tracks: Sequence[TrackEstimate]) -> list[TrackEstimate]:
+        """``pass_lane``: confirmed tracks in the ownship's way along the path that it overtakes (slower along the
+        mission velocity ``v_d`` than the mission by ``yield_min_closing_mps``, crossing it no faster than 0.5 m/s,
+        not coming at it, not yet ``yield_pass_margin_m`` behind it)."""
+        pc = self.cfg.predictive
+        if not pc.pass_lane:
+            return []
+        out = []
+        for tr in tracks:
+            a = self._along(tr, t_ns, p, v_d)
+            if (a is not None and tr.confirmed and -0.5 <= a[1] <= a[0] - pc.yield_min_closing_mps and a[2] <= 0.5
+                    and a[3] > -pc.yield_pass_margin_m):
+                out.append(tr)
+        return out
+
     def _departing(self, tr: TrackEstimate, t_ns: int, p: np.ndarray, ahead_m: float) -> bool:
         """``yield_overtaking``: the track was yielded to, has overtaken the ownship at ``p`` (m) and is at least
         ``ahead_m`` ahead of it along the path, moving on (see :meth:`_overtaking`)."""
@@ -669,11 +685,12 @@ class Guidance:
             else:
                 v_search = (clip_velocity(self._pass_velocity(v_d, tracks, t_ns, p), cfg.limits) if avoiding
                             else v_nom)
+            lanes = yielding + (self._passed_tracks(t_ns, p, v_d, tracks) if avoiding else [])
             choice = choose_velocity(
                 t_ns, p, v, v_search, prev, tracks, lat, cfg.limits, cfg.volumes, cfg.predictive,
                 search_always=avoiding, path_ref=(p_d, v_d), v_pipeline_mps=self.shaper.v,
                 lag_s=max(self._clock_s - self.tau_s - self._lag0_s, 0.0) if avoiding else 0.0,
-                yield_tracks=yielding,
+                yield_tracks=lanes,
             )
             # The probe's inputs, for logs and the battery's hindsight check (eval.encounters).
             self.last_probe = (t_ns, p.copy(), np.array(v, dtype=np.float64), v_search, np.array(prev), lat)

@@ -901,3 +901,15 @@ def test_the_lane_cost_charges_only_the_shortfall_from_the_yielded_intruders_lan
     own = np.stack([mu[0] + np.array([7.0, y, 0.0]) for y in (0.0, 2.0, 6.0)])
     cost = _lane_cost(own, mu, need, [1.5, 0.0, 0.0], cfg)
     assert np.allclose(cost, 2.0 * np.array([4.6**2, 2.6**2, 0.0]))
+
+
+def test_the_lane_cost_steps_out_of_a_slower_intruders_lane_and_gets_past_sooner():
+    # A slow intruder (0.5 m/s) 14 m ahead on the path of a 2 m/s mission. Without the lane cost the cheapest
+    # conflict-free escape creeps sideways while passing (off the path 5.7-14.3 s); paying for staying in the
+    # intruder's lane, the ownship steps out at once, passes and is back 2.5 s sooner, further from it.
+    P0, H0 = _fly_delayed({"pass_lane": False}, [14.0, 0.2, 10.0], [0.5, 0.0, 0.0], 2.0, 40.0)
+    P1, H1 = _fly_delayed({"pass_lane": True}, [14.0, 0.2, 10.0], [0.5, 0.0, 0.0], 2.0, 40.0)
+    off0, off1 = (np.flatnonzero(np.abs(P[:, 1]) > 0.5) for P in (P0, P1))
+    assert H0.min() > 4.0 and H1.min() > H0.min()
+    assert (off1[-1] - off1[0]) * 0.1 < (off0[-1] - off0[0]) * 0.1 - 1.5
+    assert abs(P1[-1, 1]) < 0.1 and np.abs(P1[:, 1]).max() < 5.5
