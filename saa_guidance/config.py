@@ -389,6 +389,14 @@ class PredictiveConfig(_Strict):
         "envelope encounters): 22 NMACs against 15 (5 fixed, 12 new: escapes from single clutter detections), "
         "return p95 11.85 -> 15.1 s, 106 flights not back on the path",
     )
+    pair_max_gap_s: float = Field(
+        0.0, ge=0,
+        description="a track with exactly two detections further apart than this is not acted on until its third, "
+        "s (0: off). Against clutter pairs confirmed under 2-of-15 (seed 11, 340: two detections 1.2 s apart, 8 m to "
+        "the side, avoided for 4.6 s while the track coasted). Off: session 27, 0.5 s, seed 11, 400, predictive: "
+        "return p95 12.6 -> 12.3 s, but envelope NMACs 11 -> 12 (84 new), all NMACs 97 -> 101, LoWC 177 -> 185: the "
+        "thin pairs are also real intruders at the edge of detection range",
+    )
     track_memory_s: float = Field(
         1.5, ge=0, le=5.0,
         description="a track that vanishes from the tracker output is still avoided (extrapolated) for this long, s",

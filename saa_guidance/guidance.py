@@ -157,6 +157,7 @@ class Guidance:
         # (t_ns, position m, velocity m/s, nominal m/s, previous command m/s, actuation latency s) of the last probe
         self.last_probe: tuple | None = None  # what the predictive policy last avoided (memory, velocity fits)
         self._hits: dict[int, tuple[int, int]] = {}  # track id -> (last detection time, detections seen)
+        self._first_hit: dict[int, int] = {}  # track id -> its first detection time seen, ns
         self._inherited: dict[int, int] = {}  # track id -> detections of the lost tracks it re-acquired
         # last estimate of each confirmed track seen and how long it is remembered, s (predictive track memory)
         self._memory: dict[int, tuple[TrackEstimate, float, int]] = {}  # id -> (last estimate, memory s, detections)
@@ -284,8 +285,16 @@ class Guidance:
             last, n = self._hits.get(tr.track_id, (None, 0))
             if tr.t_last_detection_ns != last:
                 self._hits[tr.track_id] = (tr.t_last_detection_ns, n + 1)
+                self._first_hit.setdefault(tr.track_id, tr.t_last_detection_ns)
         live = {tr.track_id for tr in tracks}
         self._hits = {i: h for i, h in self._hits.items() if i in live}
+        self._first_hit = {i: t for i, t in self._first_hit.items() if i in live}
+        if pc.pair_max_gap_s > 0.0:
+            # Two detections far apart in time, and no more, are thin evidence (two clutter points the tracker
+            # associated, confirmed under 2-of-15): not acted on until a third.
+            gap_ns = pc.pair_max_gap_s * 1e9
+            tracks = [tr for tr in tracks if self._hits[tr.track_id][1] != 2
+                      or self._hits[tr.track_id][0] - self._first_hit[tr.track_id] <= gap_ns]
         if pc.tentative_min_hits <= 1:
             return tracks
         return [tr for tr in tracks if tr.confirmed or self._hits[tr.track_id][1] >= pc.tentative_min_hits

@@ -3,6 +3,8 @@ predictive state machine (avoid, then return on a re-planned spline without a ju
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -913,3 +915,29 @@ def test_the_lane_cost_steps_out_of_a_slower_intruders_lane_and_gets_past_sooner
     assert H0.min() > 4.0 and H1.min() > H0.min()
     assert (off1[-1] - off1[0]) * 0.1 < (off0[-1] - off0[0]) * 0.1 - 1.5
     assert abs(P1[-1, 1]) < 0.1 and np.abs(P1[:, 1]).max() < 5.5
+
+
+def test_a_detection_pair_far_apart_in_time_is_not_acted_on_until_a_third_detection():
+    # pair_max_gap_s: two detections 1.2 s apart (two clutter points the tracker associated) are thin evidence;
+    # the same pair 0.1 s apart, or a third detection, is acted on.
+    p, v = np.array([0.0, 0, 10]), np.array([2.0, 0, 0])
+
+    def reasons(detections_s, gap_s, steps_s):
+        g = _straight_guidance({"pair_max_gap_s": gap_s, "reflex_range_m": 0.0})
+        out = []
+        for k in range(int(round(steps_s / 0.1)) + 1):
+            t = k * S // 10
+            seen = [d for d in detections_s if d <= k * 0.1 + 1e-9]
+            if not seen:
+                continue
+            last = int(round(seen[-1] * 10)) * S // 10
+            q = p + v * 0.1 * k + np.array([5.0, 0.0, 0.0])
+            tr = _track(q, [0, 0, 0], t, status="confirmed" if len(seen) >= 2 else "tentative")
+            tr = replace(tr, t_last_detection_ns=last)
+            out.append(g.step(t, NavState(t, p + v * 0.1 * k, v), [tr], t).reason)
+        return out
+
+    assert reasons([0.0, 1.2], 0.5, 1.3)[-1] == Reason.FOLLOWING
+    assert reasons([0.0, 1.2], 0.0, 1.3)[-1] == Reason.AVOIDING  # off: acted on at the second detection
+    assert reasons([0.0, 0.1], 0.5, 0.2)[-1] == Reason.AVOIDING
+    assert reasons([0.0, 1.2, 1.3], 0.5, 1.3)[-1] == Reason.AVOIDING
