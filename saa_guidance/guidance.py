@@ -448,8 +448,8 @@ class Guidance:
                        p: np.ndarray | None = None) -> np.ndarray:
         """The mission velocity ``v_d`` (m/s) sped up along itself by ``pass_speed_boost_mps`` (capped at
         ``pass_max_speed_mps``) when no track comes at the ownship along the path or crosses it fast; else ``v_d``.
-        With ``yield_overtaking`` (and the time ``t_ns`` and ownship position ``p``), also ``v_d`` while a track
-        ahead moves along the path faster than the mission: it is leaving, and chasing it never passes it."""
+        With ``yield_overtaking`` (and the time ``t_ns`` and ownship position ``p``), also ``v_d`` while a track it
+        yielded to has overtaken it and moves on (:meth:`_departing`): chasing it never passes it."""
         pc = self.cfg.predictive
         sp = float(np.hypot(v_d[0], v_d[1]))
         if pc.pass_speed_boost_mps <= 0.0 or sp < 1e-6:
