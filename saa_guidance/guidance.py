@@ -490,18 +490,18 @@ class Guidance:
                       tracks: Sequence[TrackEstimate]) -> list[TrackEstimate]:
         """The tracks overtaking the ownship from behind along the mission velocity ``v_d`` (m/s) that are not yet
         ``yield_pass_margin_m`` ahead of the ownship at ``p`` (``PredictiveConfig.yield_overtaking``)."""
-        if not self.cfg.predictive.yield_overtaking:
+        pc = self.cfg.predictive
+        if not pc.yield_overtaking:
             return []
         out = []
         for tr in tracks:
             a = self._along(tr, t_ns, p, v_d)
-            if a is None or a[3] >= self.cfg.predictive.yield_pass_margin_m or not self._overtaking(tr, *a[:3]):
+            if a is None or a[3] >= pc.yield_pass_margin_m or not self._overtaking(tr, *a[:3]):
                 continue
             # Yielding begins only for a confirmed track still behind the ownship, at least yield_start_range_m away,
             # flying within yield_max_angle_deg of the path direction: a turning or crossing intruder that moves
             # along the path for a moment is not overtaking (a 30 deg crossing from behind is let cross by speed
             # control), and one already close is best effort's, not a lane change's.
-            pc = self.cfg.predictive
             r_h = float(np.hypot(*(_carried(tr, t_ns) - p)[:2]))
             if tr.track_id in self._yielded or (
                     tr.confirmed and a[3] < 0.0 and r_h >= pc.yield_start_range_m
