@@ -444,23 +444,18 @@ class Guidance:
         self._pos_hist = {i: h for i, h in self._pos_hist.items() if i in live}
         return out
 
-    def _pass_velocity(self, v_d: np.ndarray, tracks: Sequence[TrackEstimate], t_ns: int | None = None,
-                       p: np.ndarray | None = None) -> np.ndarray:
+    def _pass_velocity(self, v_d: np.ndarray, tracks: Sequence[TrackEstimate], t_ns: int, p: np.ndarray) -> np.ndarray:
         """The mission velocity ``v_d`` (m/s) sped up along itself by ``pass_speed_boost_mps`` (capped at
-        ``pass_max_speed_mps``) when no track comes at the ownship along the path or crosses it fast; else ``v_d``.
-        With ``yield_overtaking`` (and the time ``t_ns`` and ownship position ``p``), also ``v_d`` while a track it
-        yielded to has overtaken it and moves on (:meth:`_departing`): chasing it never passes it."""
+        ``pass_max_speed_mps``) when no track comes at the ownship at ``p`` (m) along the path or crosses it fast;
+        else ``v_d``. With ``yield_overtaking``, also ``v_d`` while a track it yielded to has overtaken it and moves
+        on (:meth:`_departing`): chasing it never passes it."""
         pc = self.cfg.predictive
         sp = float(np.hypot(v_d[0], v_d[1]))
         if pc.pass_speed_boost_mps <= 0.0 or sp < 1e-6:
             return v_d
-        u = v_d[:2] / sp
         for tr in tracks:
-            along = float(tr.velocity_mps[:2] @ u)
-            cross = float(np.hypot(*(tr.velocity_mps[:2] - along * u)))
-            if along < pc.pass_min_along_mps or cross > pc.pass_max_cross_mps:
-                return v_d
-            if p is not None and self._departing(tr, t_ns, p, 0.0):
+            _, along, cross, _ = self._along(tr, t_ns, p, v_d)
+            if along < pc.pass_min_along_mps or cross > pc.pass_max_cross_mps or self._departing(tr, t_ns, p, 0.0):
                 return v_d
         s_new = max(sp, min(sp + pc.pass_speed_boost_mps, pc.pass_max_speed_mps))
         return np.array([v_d[0] * s_new / sp, v_d[1] * s_new / sp, v_d[2]])
@@ -496,7 +491,10 @@ class Guidance:
         out = []
         for tr in tracks:
             a = self._along(tr, t_ns, p, v_d)
-            if a is None or a[3] >= pc.yield_pass_margin_m or not self._overtaking(tr, *a[:3]):
+            if a is None:
+                continue
+            sp, along, cross, ahead = a
+            if ahead >= pc.yield_pass_margin_m or not self._overtaking(tr, sp, along, cross):
                 continue
             # Yielding begins only for a confirmed track still behind the ownship, at least yield_start_range_m away,
             # flying within yield_max_angle_deg of the path direction: a turning or crossing intruder that moves
@@ -504,8 +502,8 @@ class Guidance:
             # control), and one already close is best effort's, not a lane change's.
             r_h = float(np.hypot(*(_carried(tr, t_ns) - p)[:2]))
             if tr.track_id in self._yielded or (
-                    tr.confirmed and a[3] < 0.0 and r_h >= pc.yield_start_range_m
-                    and a[2] <= np.tan(np.radians(pc.yield_max_angle_deg)) * a[1]):
+                    tr.confirmed and ahead < 0.0 and r_h >= pc.yield_start_range_m
+                    and cross <= np.tan(np.radians(pc.yield_max_angle_deg)) * along):
                 out.append(tr)
                 self._yielded.add(tr.track_id)
         return out
@@ -521,8 +519,10 @@ class Guidance:
         out = []
         for tr in tracks:
             a = self._along(tr, t_ns, p, v_d)
-            if (a is not None and tr.confirmed and -0.5 <= a[1] <= a[0] - pc.yield_min_closing_mps and a[2] <= 0.5
-                    and a[3] > -pc.yield_pass_margin_m):
+            if a is None or not tr.confirmed:
+                continue
+            sp, along, cross, ahead = a
+            if -0.5 <= along <= sp - pc.yield_min_closing_mps and cross <= 0.5 and ahead > -pc.yield_pass_margin_m:
                 out.append(tr)
         return out
 
