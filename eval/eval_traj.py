@@ -237,6 +237,7 @@ def _truth_trajectory(run: RunResult, opts: EvalOptions) -> tuple[Trajectory, di
         "n_fixes": g.n_fixes,
         "n_no_fix": g.n_no_fix,
         "n_outliers": g.n_outliers,
+        "n_implausible": g.n_implausible,
         "dropouts": [{"start_s": a, "length_s": b} for a, b in g.dropouts],
         "noise_floor_m": g.noise_floor_m,
         "reported_sigma_m": g.reported_sigma_m,

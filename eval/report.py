@@ -127,7 +127,9 @@ def write_report(path: Path, metrics: dict, plots: list[Path]) -> None:
     ]
     if tr["source"] == "gps":
         lines += [
-            f"- GNSS: {tr['n_fixes']} fixes, {tr['n_no_fix']} without fix, {tr['n_outliers']} outliers flagged and "
+            f"- GNSS: {tr['n_fixes']} fixes, {tr['n_no_fix']} without fix, "
+            + (f"{tr['n_implausible']} with impossible positions dropped, " if tr.get("n_implausible") else "")
+            + f"{tr['n_outliers']} outliers flagged and "
             f"not used, {len(tr['dropouts'])} dropouts; noise floor {_fmt(tr.get('noise_floor_m'))} m "
             "(an estimate closer to GNSS than this cannot be shown better by it)",
         ]

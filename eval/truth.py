@@ -6,7 +6,8 @@ GNSS is used here only, to judge the estimate; it never enters the localizer.
   shortcut is metres off over a kilometre).
 - The antenna lever arm (body frame, m) is removed when the estimate's attitude is known: truth for the body origin
   is ``p_antenna - R_world_body @ lever_arm``; without attitude it is reported as not applied.
-- Quality flags: NO_FIX fixes are dropped; dropouts (gaps longer than ``max_gap_s``) are reported and never bridged;
+- Quality flags: NO_FIX fixes are dropped, and so are fixes no receiver on a drone gives (ellipsoid height outside
+  ``ALT_RANGE_M``), counted; an outlier first fix is not the origin; dropouts (gaps longer than ``max_gap_s``) are reported and never bridged;
   outliers (residual to a robust local fit above ``outlier_sigma`` x the noise floor) are flagged and removed.
 - Noise floor: the RMS of the residual of each fix to a local quadratic fit over its neighbours (window of
   ``floor_window_s``), scaled for the fit's degrees of freedom: the error an estimate cannot be shown to beat.
@@ -38,6 +39,18 @@ class GnssTruth:
     noise_floor_m: float | None = None
     reported_sigma_m: float | None = None
     max_gap_s: float = 0.0
+    n_implausible: int = 0  # fixes dropped as impossible (see ALT_RANGE_M), beside n_no_fix
+
+
+# Ellipsoid heights a fix on a drone can have (m): the Dead Sea shore is -430 m, the geoid departs from the ellipsoid
+# by about +-100 m, and the vehicle flies below 20 km. A fix outside is a corrupt value, not a place: a first fix of
+# 1e9 m height made the whole truth trajectory relative to it (found in review: no error, every figure wrong).
+ALT_RANGE_M = (-1000.0, 20000.0)
+
+
+def _plausible(f: GnssFix) -> bool:
+    # (GnssFix itself holds latitude and longitude in range and every value finite)
+    return ALT_RANGE_M[0] <= float(f.alt_m) <= ALT_RANGE_M[1]
 
 
 def _local_quadratic_residuals(t_s: np.ndarray, p: np.ndarray, window_s: float, usable: np.ndarray) -> np.ndarray:
@@ -94,10 +107,12 @@ def gnss_truth(
     """Turn GNSS fixes into an ENU truth trajectory of the antenna, with dropouts, outliers and noise floor."""
     import pymap3d
 
-    valid = [f for f in fixes if f.status != GnssStatus.NO_FIX]
-    n_no_fix = len(fixes) - len(valid)
+    fixed = [f for f in fixes if f.status != GnssStatus.NO_FIX]
+    n_no_fix = len(fixes) - len(fixed)
+    valid = [f for f in fixed if _plausible(f)]
     if len(valid) < 3:
-        raise EvalError(f"too few GNSS fixes for a truth trajectory: {len(valid)} valid of {len(fixes)}")
+        raise EvalError(f"too few GNSS fixes for a truth trajectory: {len(valid)} valid of {len(fixes)}"
+                        + (f" ({len(fixed) - len(valid)} with impossible positions)" if len(valid) < len(fixed) else ""))
     t_ns = np.array([f.t_ns for f in valid], dtype=np.int64)
     order = np.argsort(t_ns, kind="stable")
     t_ns = t_ns[order]
@@ -111,6 +126,12 @@ def gnss_truth(
 
     t_s = (t_ns - t_ns[0]) / 1e9
     outliers, res = _flag_outliers(t_s, p, floor_window_s, outlier_sigma)
+    if origin_lla is None and outliers[0] and not outliers.all():
+        # The origin is the first fix that is no outlier: an outlier origin put every position metres to kilometres
+        # off. (ENU around another point is a rigid motion of these, so the flags and residuals do not change.)
+        o = tuple(float(v) for v in lla[int(np.argmin(outliers))])
+        e, n, u = pymap3d.geodetic2enu(lla[:, 0], lla[:, 1], lla[:, 2], o[0], o[1], o[2])
+        p = np.stack([e, n, u], axis=1)
     inl = np.isfinite(res) & ~outliers
     floor = None
     if np.count_nonzero(inl) >= 5:
@@ -131,6 +152,7 @@ def gnss_truth(
         noise_floor_m=floor,
         reported_sigma_m=float(np.median(sig)) if sig.size else None,
         max_gap_s=float(np.max(gaps)) if gaps.size else 0.0,
+        n_implausible=len(fixed) - len(valid),
     )
 
 

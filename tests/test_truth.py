@@ -68,3 +68,28 @@ def test_too_few_fixes():
     t_ns, p = _path(2)
     with pytest.raises(EvalError, match="too few GNSS fixes for a truth trajectory: 2 valid of 2"):
         gnss_truth(_fixes(p, t_ns))
+
+
+def test_an_impossible_or_outlying_first_fix_is_not_the_origin():
+    # Review: a first fix 1e9 m up (a corrupt value) became the origin, and every truth position was relative to it.
+    t_ns, p = _path(200)
+    bad = p.copy()
+    bad[0, 2] = 1e9
+    fixes = _fixes(bad, t_ns)
+    g = gnss_truth(fixes)
+    assert g.n_implausible == 1 and g.n_outliers == 0
+    assert g.trajectory.t_ns[0] == t_ns[1]
+    assert np.max(np.abs(g.trajectory.positions_xyz - (p[1:] - p[1]))) < 1e-3  # ENU around fix 1: near p - p[1]
+    # a first fix 30 m off (possible, but an outlier): flagged, and the origin is the next fix
+    bad = p.copy()
+    bad[0] += np.array([30.0, 0.0, 0.0])
+    g = gnss_truth(_fixes(bad, t_ns))
+    assert g.n_outliers == 1 and g.n_implausible == 0
+    assert np.allclose(g.trajectory.positions_xyz[0], 0.0, atol=1e-6)
+    assert np.max(np.abs(g.trajectory.positions_xyz - (p[1:] - p[1]))) < 1e-3
+    # impossible heights are counted, not used; too few left is one clear error
+    fixes = _fixes(p[:4], t_ns[:4])
+    fixes[1] = GnssFix(fixes[1].t_ns, fixes[1].lat_deg, fixes[1].lon_deg, 25000.0)
+    fixes[2] = GnssFix(fixes[2].t_ns, fixes[2].lat_deg, fixes[2].lon_deg, -5000.0)
+    with pytest.raises(EvalError, match=r"2 valid of 4 \(2 with impossible positions\)"):
+        gnss_truth(fixes)
