@@ -61,6 +61,20 @@ class PipelineConfig(_Strict):
         "companion takes control, flown from then; None: hold station there"
     )
     nav_max_age_s: float = Field(0.5, gt=0.0, description="an older navigation estimate is unhealthy")
+    nav_frozen_s: float = Field(
+        1.0, gt=0.0,
+        description="a navigation pose repeated exactly (every element of T_world_body) this long while its stamps "
+        "advance is a frozen localizer, unhealthy until the pose moves: a real estimate never repeats to the last bit "
+        "(sensor noise), and a frozen one with fresh stamps looked healthy, its position fed to the autopilot",
+    )
+    nav_max_speed_mps: float = Field(
+        30.0, gt=0.0, description="an estimate faster than this (m/s) is unhealthy, whatever the localizer says of it"
+    )
+    nav_max_distance_m: float = Field(
+        50_000.0, gt=0.0,
+        description="an estimate farther than this (m) from the localizer's origin is unhealthy: a multirotor "
+        "sortie stays within a few km, and a finite but absurd position (1e9 m) was taken as healthy",
+    )
     imu_output_hz: float = Field(50.0, gt=0.0, description="IMU-rate states sent back by the localizer")
     max_nav_backlog: int = Field(2, ge=1, description="scans waiting in the localizer before new ones are skipped")
     max_perception_backlog: int = Field(1, ge=1, description="scans waiting in perception before new ones are skipped")

@@ -448,6 +448,38 @@ _NAV_COV_POS = slice(3, 6)
 _NAV_COV_VEL = slice(6, 9)
 
 
+class NavWatch:
+    """The live loop's own check of the localizer's output, beside the health it reports of itself: a state is
+    unhealthy when it is farther than ``max_distance_m`` from the world origin, faster than ``max_speed_mps``, or
+    when its pose has repeated exactly for ``frozen_s`` (a frozen localizer re-stamping one state). Feed every state
+    taken as the latest with :meth:`add` (in time order); :meth:`why` gives the reason, '' when plausible."""
+
+    def __init__(self, frozen_s: float, max_speed_mps: float, max_distance_m: float) -> None:
+        self.frozen_ns = int(frozen_s * 1e9)
+        self.max_speed_mps = float(max_speed_mps)
+        self.max_distance_m = float(max_distance_m)
+        self._T: np.ndarray | None = None
+        self._moved_ns: int | None = None  # stamp of the state that last changed the pose
+
+    def add(self, s) -> None:
+        T = np.asarray(s.T_world_body, dtype=np.float64)
+        if self._T is None or not np.array_equal(T, self._T):
+            self._T = T.copy()
+            self._moved_ns = int(s.t_ns)
+
+    def why(self, s) -> str:
+        d = float(np.linalg.norm(np.asarray(s.T_world_body, dtype=np.float64)[:3, 3]))
+        if not d <= self.max_distance_m:
+            return f"navigation position {d:.3g} m from the origin (live.pipeline.nav_max_distance_m {self.max_distance_m:g})"
+        v = float(np.linalg.norm(np.asarray(s.v_world_mps, dtype=np.float64)))
+        if not v <= self.max_speed_mps:
+            return f"navigation speed {v:.3g} m/s (live.pipeline.nav_max_speed_mps {self.max_speed_mps:g})"
+        if self._moved_ns is not None and s.t_ns - self._moved_ns >= self.frozen_ns:
+            return (f"navigation pose unchanged for {(s.t_ns - self._moved_ns) * 1e-9:.1f} s with fresh stamps: "
+                    "a frozen localizer")
+        return ""
+
+
 def _yaw_of(T: np.ndarray) -> float:
     return math.atan2(T[1, 0], T[0, 0])
 
@@ -486,6 +518,7 @@ class LiveApp:
         self.guidance = None
         self.supervisor = None
         self.nav_latest = None  # NavStateEstimate
+        self.nav_watch = self._new_nav_watch()
         self.nav_origin = None  # position where the companion took control (the mission is relative to it)
         self.alignment = HeadingAlignment(cfg.live.alignment)  # world frame -> the autopilot's local frame
         self._recording_dir: Path | None = None  # the run folder opened by _open_recording
@@ -615,6 +648,7 @@ class LiveApp:
         finally:
             self.perc_worker = perc
         self.nav_latest = self.nav_origin = None
+        self.nav_watch = self._new_nav_watch()
         # a fresh localizer is a fresh world frame: the heading to the autopilot's frame is measured again, and
         # the autopilot is told the external estimate jumped
         self.alignment = HeadingAlignment(self.cfg.live.alignment)
@@ -640,6 +674,10 @@ class LiveApp:
         self._ap_clock = BootClockMap()
         self.alignment = HeadingAlignment(self.cfg.live.alignment)
         self._offset_seen = None
+
+    def _new_nav_watch(self) -> NavWatch:
+        c = self.cfg.live.pipeline
+        return NavWatch(c.nav_frozen_s, c.nav_max_speed_mps, c.nav_max_distance_m)
 
     def nav_healthy_now(self) -> bool:
         """Whether the navigation estimate is healthy right now (drains the workers first)."""
@@ -858,14 +896,16 @@ class LiveApp:
         self.guidance = Guidance(mission, g)
 
     def _external_nav(self, s) -> None:
-        """Send a localizer state to the autopilot as ODOMETRY (``live.external_nav``): healthy states only (an
-        unhealthy localizer sends nothing, and the autopilot's EKF times its external source out), at most
+        """Send a localizer state to the autopilot as ODOMETRY (``live.external_nav``): healthy states only, that
+        :class:`NavWatch` passes too (an unhealthy localizer sends nothing, and the autopilot's EKF times its external source out), at most
         ``rate_hz``, newest first. The delay from the state's time to sending is kept for the report (the autopilot's
         VISO_DELAY_MS / EKF2_EV_DELAY)."""
         from saa_nav.states import Health
 
         c = self.cfg.live.external_nav
         if not c.enabled or self.link is None or s.health not in (Health.OK, Health.DEGRADED):
+            return
+        if self.nav_watch.why(s):  # frozen, absurd: the EKF would take it as truth
             return
         if self._odom_last_ns is not None and s.t_ns - self._odom_last_ns < 1e9 / c.rate_hz - 2_000_000:
             return
@@ -1044,6 +1084,7 @@ class LiveApp:
                     for s in states:
                         if self.nav_latest is None or s.t_ns >= self.nav_latest.t_ns:
                             self.nav_latest = s
+                            self.nav_watch.add(s)
                         self.alignment.add_nav(s.t_ns, _yaw_of(np.asarray(s.T_world_body)))
                         self._external_nav(s)
                         if s.kind == "scan":
@@ -1090,6 +1131,9 @@ class LiveApp:
             return False, "navigation estimate stamped ahead of the clock"
         if s.health not in (Health.OK, Health.DEGRADED):
             return False, f"navigation {s.health.value}"
+        why = self.nav_watch.why(s)
+        if why:
+            return False, why
         offset, why = self.alignment.offset(now)
         if offset is None:  # the direction of a setpoint is not known
             return False, f"heading to the autopilot's frame: {why}"

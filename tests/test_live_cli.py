@@ -353,6 +353,7 @@ def test_external_nav_sends_healthy_states_at_its_rate_with_their_quality():
     app.clock_ns = lambda: 10_000_000_000
     sent = []
     app.link = types.SimpleNamespace(send_odometry=lambda *a: sent.append(a))
+    app.nav_watch = app._new_nav_watch()
     cov = np.diag(np.arange(1.0, 10.0))
 
     def state(t_ms, health):
@@ -384,13 +385,71 @@ def test_a_navigation_estimate_stamped_ahead_of_the_clock_is_not_healthy():
     app = LiveApp.__new__(LiveApp)
     app.cfg = SaaConfig()
     app.alignment = HeadingAlignment(HeadingAlignmentConfig(mode="none"))
+    app.nav_watch = app._new_nav_watch()
     now = 100_000_000_000
-    app.nav_latest = types.SimpleNamespace(t_ns=now - 100_000_000, health=Health.OK)
+    app.nav_latest = types.SimpleNamespace(t_ns=now - 100_000_000, health=Health.OK, T_world_body=np.eye(4),
+                                           v_world_mps=np.zeros(3))
     assert app._nav_health(now) == (True, "")
     app.nav_latest.t_ns = now + 10_000_000_000
     assert app._nav_health(now) == (False, "navigation estimate stamped ahead of the clock")
     app.nav_latest.t_ns = now + 100_000_000  # within nav_max_age_s: a mapping jitter, not a fault
     assert app._nav_health(now) == (True, "")
+
+
+def test_a_frozen_or_absurd_navigation_estimate_is_not_healthy_and_not_sent_to_the_autopilot():
+    # Review: a localizer frozen at one pose with fresh stamps, flagged healthy by itself, passed (its position
+    # fed to the autopilot as ODOMETRY, the mission flown from it), and so did a finite position of 1e9 m.
+    import types
+
+    from eval.live import LiveApp, LiveReport
+    from saa_guidance.frames import HeadingAlignment, HeadingAlignmentConfig
+    from saa_nav.states import Health
+
+    app = LiveApp.__new__(LiveApp)
+    app.cfg = SaaConfig(live=LiveConfig(external_nav={"enabled": True, "rate_hz": 10}))
+    app.alignment = HeadingAlignment(HeadingAlignmentConfig(mode="none"))
+    app.report = LiveReport()
+    app._odom_last_ns, app._odom_resets = None, 0
+    app.clock_ns = lambda: 0
+    sent = []
+    app.link = types.SimpleNamespace(send_odometry=lambda *a: sent.append(a[0]))
+    app.nav_watch = app._new_nav_watch()
+    rng = np.random.default_rng(0)
+
+    def state(t_ns, T, v=(0.0, 0.0, 0.0)):
+        return types.SimpleNamespace(t_ns=t_ns, T_world_body=T, v_world_mps=np.asarray(v), covariance=None,
+                                     health=Health.OK)
+
+    def feed(s):
+        app.nav_latest = s
+        app.nav_watch.add(s)
+        app._external_nav(s)
+        return app._nav_health(s.t_ns)
+
+    T = np.eye(4)
+    for k in range(20):  # hovering: a pose that moves by noise only, at 10 Hz, is healthy
+        T = T.copy()
+        T[:3, 3] += 1e-4 * rng.standard_normal(3)
+        assert feed(state(k * 100_000_000, T)) == (True, "")
+    assert len(sent) == 20
+    for k in range(20, 40):  # then the same pose re-stamped
+        ok, why = feed(state(k * 100_000_000, T.copy(), (1.0, 0.0, 0.0)))
+        assert ok == (k < 29)  # the last change was at k = 19: unhealthy from 1.0 s after it
+        if not ok:
+            assert why == f"navigation pose unchanged for {(k - 19) / 10:.1f} s with fresh stamps: a frozen localizer"
+    assert len(sent) == 29  # and not sent on as ODOMETRY either
+    T = T.copy()
+    T[0, 3] += 0.01
+    assert feed(state(4_000_000_000, T)) == (True, "")  # it moves again: healthy again
+    far = np.eye(4)
+    far[0, 3] = 1e9
+    assert feed(state(4_100_000_000, far)) == (
+        False, "navigation position 1e+09 m from the origin (live.pipeline.nav_max_distance_m 50000)")
+    T = T.copy()
+    T[1, 3] += 0.01
+    assert feed(state(4_200_000_000, T, (0.0, 45.0, 0.0))) == (
+        False, "navigation speed 45 m/s (live.pipeline.nav_max_speed_mps 30)")
+    assert len(sent) == 30
 
 
 def test_the_heading_to_the_autopilots_frame_is_an_event_when_measured_lost_and_found():
