@@ -818,4 +818,5 @@ class KittiRecording(Recording):
 
     def __iter__(self) -> Iterator[Record]:
         self._check_open()
-        return merge_in_time({n: gen() for n, (_, _, gen) in self._streams.items()}, self.skipped)
+        return merge_in_time({n: gen() for n, (_, _, gen) in self._streams.items()}, self.skipped,
+                            where=str(self.path))

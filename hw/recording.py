@@ -126,6 +126,9 @@ def with_next(items: Iterable[T], n: int) -> Iterator[tuple[T, list[T]]]:
 STAMP_GLITCH_GAP_NS = 1_000_000_000  # a step (either way) longer than this must be confirmed by the next items
 STAMP_GLITCH_END_GAP_NS = 600_000_000_000  # the first and last items: a step of more than this from the rest
 STAMP_GLITCH_VOTES = 4  # items after each one that vote on its stamp
+# Records in a row more than STAMP_GLITCH_GAP_NS behind the stream: its clock stepped back for good (a driver or
+# sensor clock reset), and every later record would be dropped as out of order, counted but lost. One error instead.
+STAMP_STEP_BACK_RECORDS = 20
 
 
 def drop_stamp_glitches(
@@ -173,20 +176,32 @@ def drop_stamp_glitches(
             yield item
 
 
-def _ordered(name: str, records: Iterable[Record], skipped: SkipCounter, window_ns: int) -> Iterator[Record]:
+def _ordered(name: str, records: Iterable[Record], skipped: SkipCounter, window_ns: int,
+             where: str | None = None) -> Iterator[Record]:
     """Re-order one stream within ``window_ns`` and drop (count) records that arrive later than that.
 
     Exact duplicates of a stamp already emitted are dropped too: two IMU samples at one instant are one sample
-    logged twice. Stamps thrown far ahead are dropped first (:func:`drop_stamp_glitches`).
+    logged twice. Stamps thrown far ahead are dropped first (:func:`drop_stamp_glitches`). A clock that steps back
+    for good (``STAMP_STEP_BACK_RECORDS``) raises ReaderError, prefixed with ``where`` (the file).
     """
     heap: list[tuple[int, int, Record]] = []
     last_out: int | None = None
     counter = itertools.count()
-    for rec in drop_stamp_glitches(records, _stamp, skipped, name):
+    back: list[int] = []  # stamps of the records in a row far behind the stream (a clock stepped back?)
+    newest = None  # the newest stamp taken
+    for n, rec in enumerate(drop_stamp_glitches(records, _stamp, skipped, name)):
         t = rec.t_ns
         if last_out is not None and t <= last_out:
             skipped.skip(name, "duplicate stamps" if t == last_out else "out-of-order stamps")
+            back = back + [t] if t < last_out - STAMP_GLITCH_GAP_NS else []
+            if len(back) >= STAMP_STEP_BACK_RECORDS:
+                raise ReaderError(
+                    f"{where + ': ' if where else ''}stream {name}: the clock steps back by {(newest - back[0]) * 1e-9:.3f} s at record "
+                    f"{n - len(back) + 2} and stays back ({len(back)} records so far): every later record would be "
+                    "dropped as out of order; split the recording there")
             continue
+        back = []
+        newest = t if newest is None else max(newest, t)
         heapq.heappush(heap, (t, next(counter), rec))
         while heap and heap[0][0] < t - window_ns:
             tt, _, r = heapq.heappop(heap)
@@ -205,18 +220,20 @@ def _ordered(name: str, records: Iterable[Record], skipped: SkipCounter, window_
 
 
 def merge_in_time(
-    streams: dict[str, Iterable[Record]], skipped: SkipCounter, reorder_window_ns: int = 200_000_000
+    streams: dict[str, Iterable[Record]], skipped: SkipCounter, reorder_window_ns: int = 200_000_000,
+    where: str | None = None,
 ) -> Iterator[Record]:
     """Merge per-stream iterables into one time-ordered iterator.
 
     Each stream is first re-ordered within ``reorder_window_ns`` (driver stamps jitter), then the streams are merged
-    with a heap, ties broken by stream name so that the output is deterministic.
+    with a heap, ties broken by stream name so that the output is deterministic. ``where`` (the file) prefixes the
+    error of a stream whose clock steps back for good.
     """
 
     def keyed(name: str, it: Iterable[Record]) -> Iterator[tuple[int, str, int, Record]]:
         # a function, not a nested generator expression: that would bind ``name`` late (every stream would get
         # the last stream's name, and equal stamps would then compare records)
-        for i, rec in enumerate(_ordered(name, it, skipped, reorder_window_ns)):
+        for i, rec in enumerate(_ordered(name, it, skipped, reorder_window_ns, where)):
             yield rec.t_ns, name, i, rec
 
     ordered = [keyed(name, it) for name, it in sorted(streams.items())]

@@ -892,7 +892,7 @@ class RosbagRecording(Recording):
         streams = {t: self._decode_stream(t, demux.stream(t)) for t in self._selected if counts[t] > 0}
         sensor = {t: it for t, it in streams.items() if MSGTYPE_KIND[self._all_topics[t]] != "json"}
         logs = [it for t, it in streams.items() if t not in sensor]
-        merged = merge_in_time(sensor, self.skipped, self.reorder_window_ns)
+        merged = merge_in_time(sensor, self.skipped, self.reorder_window_ns, where=str(self.path))
         if not logs:
             return merged
         # JSON logs are stamped with the bag record time (already in order) and may share a stamp legitimately

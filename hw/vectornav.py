@@ -972,4 +972,4 @@ class VectorNavRecording(Recording):
         if not streams:  # nothing selected: still read once so that damage is reported
             for _ in self._records(self.skipped):
                 pass
-        yield from merge_in_time(streams, self.skipped)
+        yield from merge_in_time(streams, self.skipped, where=str(self.path))

@@ -86,6 +86,24 @@ def test_merge_in_time_drops_a_message_logged_twice_in_the_middle_of_a_stream():
     assert sk == {("imu", "duplicate stamps"): 4}
 
 
+def test_merge_in_time_refuses_a_clock_that_steps_back_for_good_instead_of_losing_the_rest():
+    # before: every record after the step was dropped as out of order (counted, but the rest of the stream lost)
+    from hw.errors import ReaderError
+
+    def imu(t_s):
+        return ImuSample(int(round(t_s * S)), np.array([0.0, 0.0, 9.8]), np.zeros(3))
+
+    ahead = [imu(100 + i * 0.01) for i in range(50)]
+    with pytest.raises(ReaderError, match=r"^rec\.bag: stream imu: the clock steps back by 50\.490 s at record 51 and "
+                       r"stays back \(20 records so far\)"):
+        list(merge_in_time({"imu": ahead + [imu(50 + i * 0.01) for i in range(100)]}, SkipCounter(), where="rec.bag"))
+    # a step back that the stream catches up with inside 20 records is dropped and counted, as before
+    sk = SkipCounter()
+    out = list(merge_in_time({"imu": ahead + [imu(98.995 + i * 0.1) for i in range(30)]}, sk))
+    # (the 13 older than the 200 ms re-order window behind the newest; 5 of them more than 1 s behind)
+    assert len(out) == 50 + 17 and sk == {("imu", "out-of-order stamps"): 13}
+
+
 def _pcap_records(data: bytes) -> list[int]:
     """Byte offsets of the record headers of a classic little-endian pcap."""
     assert data[:4] == b"\xd4\xc3\xb2\xa1"
