@@ -897,8 +897,8 @@ class LiveApp:
 
     def _external_nav(self, s) -> None:
         """Send a localizer state to the autopilot as ODOMETRY (``live.external_nav``): healthy states only, that
-        :class:`NavWatch` passes too (an unhealthy localizer sends nothing, and the autopilot's EKF times its external source out), at most
-        ``rate_hz``, newest first. The delay from the state's time to sending is kept for the report (the autopilot's
+        :class:`NavWatch` passes too (an unhealthy localizer sends nothing, and the autopilot's EKF times its external
+        source out), at most ``rate_hz``, newest first. The delay from the state's time to sending is kept for the report (the autopilot's
         VISO_DELAY_MS / EKF2_EV_DELAY)."""
         from saa_nav.states import Health
 

@@ -187,20 +187,20 @@ def _ordered(name: str, records: Iterable[Record], skipped: SkipCounter, window_
     heap: list[tuple[int, int, Record]] = []
     last_out: int | None = None
     counter = itertools.count()
-    back: list[int] = []  # stamps of the records in a row far behind the stream (a clock stepped back?)
+    n_back, back_t = 0, 0  # records in a row far behind the stream (a clock stepped back?), the first one's stamp
     newest = None  # the newest stamp taken
     for n, rec in enumerate(drop_stamp_glitches(records, _stamp, skipped, name)):
         t = rec.t_ns
         if last_out is not None and t <= last_out:
             skipped.skip(name, "duplicate stamps" if t == last_out else "out-of-order stamps")
-            back = back + [t] if t < last_out - STAMP_GLITCH_GAP_NS else []
-            if len(back) >= STAMP_STEP_BACK_RECORDS:
+            n_back, back_t = (n_back + 1, back_t if n_back else t) if t < last_out - STAMP_GLITCH_GAP_NS else (0, 0)
+            if n_back >= STAMP_STEP_BACK_RECORDS:
                 raise ReaderError(
-                    f"{where + ': ' if where else ''}stream {name}: the clock steps back by {(newest - back[0]) * 1e-9:.3f} s at record "
-                    f"{n - len(back) + 2} and stays back ({len(back)} records so far): every later record would be "
-                    "dropped as out of order; split the recording there")
+                    f"{where + ': ' if where else ''}stream {name}: the clock steps back by "
+                    f"{(newest - back_t) * 1e-9:.3f} s at record {n - n_back + 2} and stays back ({n_back} records so "
+                    "far): every later record would be dropped as out of order; split the recording there")
             continue
-        back = []
+        n_back = 0
         newest = t if newest is None else max(newest, t)
         heapq.heappush(heap, (t, next(counter), rec))
         while heap and heap[0][0] < t - window_ns:
