@@ -548,6 +548,8 @@ class LiveApp:
         self.last_guidance = None
         self._link_lost: str | None = None
         self._n_lost_seen = 0  # the link's n_lost at the last look
+        self._rerequests_base = 0  # the link's stream_rerequests at the start of this session
+        self._rerequest_told = False  # the session's first one is an event
         self.errors: list[str] = []
 
     # ----------------------------------------------------------------------------------------------- life cycle
@@ -671,6 +673,7 @@ class LiveApp:
         self.link = MavlinkLink(self.cfg.live.mavlink, self.clock_ns, on_message=self._on_mavlink).open()
         # another autopilot: its clock and its frame are its own
         self._n_lost_seen = 0
+        self._rerequests_base = 0
         self._ap_clock = BootClockMap()
         self.alignment = HeadingAlignment(self.cfg.live.alignment)
         self._offset_seen = None
@@ -759,6 +762,7 @@ class LiveApp:
         self.supervisor = Supervisor(self.cfg.live.supervisor)
         self.link.take_heartbeats()  # those of an earlier session or between sessions are not this one's
         self._n_lost_seen = self.link.n_lost  # (and so are the link's losses)
+        self._rerequests_base, self._rerequest_told = getattr(self.link, "stream_rerequests", 0), False
         self.guidance = None
         self.nav_origin = None  # set when the supervisor first has control (the mission is relative to it)
         if self.link.heartbeat is None:
@@ -868,6 +872,7 @@ class LiveApp:
                           rate_hz=round(self.vn.stats.rate_hz(), 2)) if self.vn else {},
             "mavlink_ignored": {f"{k[0]}:{k[1]}": v for k, v in self.link.decoder.ignored.items()} if self.link else {},
             "setpoints_sent": self.link.n_setpoints if self.link else 0,
+            "stream_rerequests": getattr(self.link, "stream_rerequests", 0) - self._rerequests_base,
             "setpoints_limited": self.report.setpoints_limited,
             "rejected_signatures": self.link.rejected_signatures if self.link else 0,
             "recording_dropped": self.bag.dropped if self.bag else 0,
@@ -939,6 +944,15 @@ class LiveApp:
         if lost != self._link_lost:
             self._event(now, f"autopilot link {lost}: reconnecting" if lost else "autopilot link reconnected")
             self._link_lost = lost
+
+    def _watch_streams(self, now: int) -> None:
+        """An event the first time in a session that the link asks for the autopilot's telemetry again (it rebooted,
+        or a stream went silent: :meth:`hw.mavlink.MavlinkLink.tick`), saying why; the report counts them all."""
+        n = getattr(self.link, "stream_rerequests", 0)
+        if not self._rerequest_told and n > self._rerequests_base:
+            self._event(now, "autopilot telemetry asked for again (MAV_CMD_SET_MESSAGE_INTERVAL): "
+                        f"{getattr(self.link, 'last_rerequest', None)}; later ones are counted")
+            self._rerequest_told = True
 
     def _link_lost_since(self) -> str | None:
         """Why the autopilot link is down, or was lost since the last look (a tcp link reopened meanwhile: within
@@ -1195,6 +1209,7 @@ class LiveApp:
         healthy, why = self._nav_health(now)
         link = self.link
         self._watch_link(now)
+        self._watch_streams(now)
         self._watch_alignment(now)
         x = SupervisorInputs(
             t_ns=now, lidar_last_ns=self.lidar_last_ns, imu_last_ns=self.imu_last_ns, nav_healthy=healthy,

@@ -7,7 +7,9 @@ The link (pymavlink; serial, UDP or TCP):
   ``target_component`` 0, so it is set from the heartbeat's source); traffic from any other system id is ignored
   and counted;
 - tells PX4 from ArduPilot by the heartbeat's ``autopilot`` field and decodes its mode and armed state;
-- asks for its telemetry with ``MAV_CMD_SET_MESSAGE_INTERVAL`` (ArduCopter streams nothing to a new link before);
+- asks for its telemetry with ``MAV_CMD_SET_MESSAGE_INTERVAL`` (ArduCopter streams nothing to a new link before),
+  and asks again when a stream asked for goes silent while the heartbeats go on, or the autopilot's boot clock steps
+  back: a rebooted ArduPilot has forgotten the intervals and streams nothing again (:meth:`MavlinkLink.tick`);
 - sends velocity + yaw-rate setpoints as ``SET_POSITION_TARGET_LOCAL_NED`` (``MAV_FRAME_LOCAL_NED``, type_mask 1479).
   Guidance works in world ENU; :func:`velocity_enu_to_ned` here is the one and only place where it becomes NED;
 - asks for modes with ``MAV_CMD_DO_SET_MODE`` and arms only when the link was configured with ``allow_arm``;
@@ -31,7 +33,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from hw.config_base import StrictConfig
 from hw.errors import ConfigError, ReaderError, SaaError
@@ -118,6 +120,22 @@ DEFAULT_STREAMS_HZ = {
     "HEARTBEAT": 5.0,
 }
 
+
+# Keeping the streams asked for alive (MavlinkLink.tick). A stream is silent when nothing of it arrived for
+# max(STREAM_SILENCE_PERIODS periods, STREAM_SILENCE_MIN_S) since it last arrived or was last asked for; it is asked
+# for again only while the autopilot's heartbeat is at most STREAM_HEARTBEAT_FRESH_S old (otherwise the autopilot or
+# the link is gone, which is the heartbeat timeout's business, and a request would be lost anyway). Requests go out
+# at most once every STREAM_REREQUEST_MIN_S; a stream that stays silent after being asked for again waits twice as
+# long each time, up to STREAM_REREQUEST_MAX_S (a message the autopilot cannot send never comes, and every request
+# is answered with a COMMAND_ACK).
+STREAM_SILENCE_PERIODS = 3.0
+STREAM_SILENCE_MIN_S = 2.0
+STREAM_HEARTBEAT_FRESH_S = 2.0
+STREAM_REREQUEST_MIN_S = 2.0
+STREAM_REREQUEST_MAX_S = 30.0
+# the autopilot's time_boot_ms going back by more than this is a reboot (messages of different types may be stamped
+# a little out of order, each with the time of its own sample)
+BOOT_CLOCK_STEP_BACK_S = 1.0
 
 _retry_sleep = time.sleep  # between refused tcp connects (a test replaces it)
 
@@ -354,6 +372,12 @@ class TelemetryDecoder:
     autopilot_sysid / autopilot_compid: the autopilot to accept (None: pin the first autopilot heartbeat seen).
     Messages from any other system id are ignored and counted in ``ignored`` by (sysid, type); messages of the
     pinned system from another component (a gimbal, a radio) are ignored too, except the radio's RADIO_STATUS.
+
+    Of the pinned autopilot's messages (all of them, decoded into a record or not) it keeps ``last_ns``, the arrival
+    of the latest of each type, and ``time_boot_ms``, the latest boot stamp of those that carry one (arrived at
+    ``time_boot_ns``); ``reboots`` counts that stamp going back by more than ``BOOT_CLOCK_STEP_BACK_S`` (the
+    autopilot rebooted; a wrap after 49.7 days counts too), and ``last_reboot`` is (stamp before ms, stamp after ms,
+    arrival of the stamp before ns) of the last one.
     """
 
     def __init__(self, autopilot_sysid: int | None = None, autopilot_compid: int | None = None) -> None:
@@ -362,6 +386,11 @@ class TelemetryDecoder:
         self.kind: str | None = None
         self.ignored: Counter = Counter()
         self.decoded: Counter = Counter()
+        self.last_ns: dict[str, int] = {}
+        self.time_boot_ms: int | None = None
+        self.time_boot_ns: int | None = None
+        self.reboots = 0
+        self.last_reboot: tuple[int, int, int] | None = None
 
     @property
     def pinned(self) -> bool:
@@ -383,6 +412,14 @@ class TelemetryDecoder:
             self.ignored[(src_sys, mtype)] += 1
             return None
         self.decoded[mtype] += 1
+        self.last_ns[mtype] = t_ns
+        tb = getattr(msg, "time_boot_ms", None)
+        if tb is not None:
+            tb = int(tb)
+            if self.time_boot_ms is not None and self.time_boot_ms - tb > BOOT_CLOCK_STEP_BACK_S * 1000:
+                self.reboots += 1
+                self.last_reboot = (self.time_boot_ms, tb, self.time_boot_ns)
+            self.time_boot_ms, self.time_boot_ns = tb, t_ns
         if mtype == "HEARTBEAT":
             if autopilot_kind(msg) != self.kind:
                 self.ignored[(src_sys, "HEARTBEAT of another autopilot kind")] += 1
@@ -616,6 +653,7 @@ class MavlinkConfig(StrictConfig):
     signing_key_file: MAVLink 2 signing key (64 hex digits or 32 bytes); when set every message sent is signed and
         every unsigned or badly signed message received is dropped.
     allow_arm: the link may send an arm command (never otherwise).
+    landed_state_max_age_s: how long EXTENDED_SYS_STATE's landed state holds; older, it is unknown (None).
     """
 
     url: str = "udpin:127.0.0.1:14540"
@@ -629,6 +667,10 @@ class MavlinkConfig(StrictConfig):
     signing_key_file: Path | None = None
     signing_link_id: int = Field(1, ge=0, le=255)
     allow_arm: bool = False
+    landed_state_max_age_s: float = Field(
+        3.0, gt=0.0, description="the landed state is unknown (None) when the last EXTENDED_SYS_STATE is older than "
+        "this (s): an autopilot that stopped reporting it must not leave a stale in_air / on_ground deciding; "
+        "3 s is three periods of its default 1 Hz stream")
 
     @field_validator("url")
     @classmethod
@@ -651,6 +693,15 @@ class MavlinkConfig(StrictConfig):
             if not hz > 0.0:
                 raise ValueError(f"stream {name}: rate must be positive, got {hz}")
         return v
+
+    @model_validator(mode="after")
+    def _landed_state_age(self) -> MavlinkConfig:
+        hz = self.streams_hz.get("EXTENDED_SYS_STATE")
+        if hz is not None and 1.0 / hz >= self.landed_state_max_age_s:
+            raise ValueError(f"landed_state_max_age_s ({self.landed_state_max_age_s:g} s) must be longer than the "
+                             f"period of the EXTENDED_SYS_STATE stream asked for ({1.0 / hz:g} s at {hz:g} Hz), or "
+                             "the landed state is unknown between two reports")
+        return self
 
 
 @dataclass(frozen=True, slots=True)
@@ -681,8 +732,10 @@ class MavlinkLink:
     to keep the heartbeat going; every time is on ``clock_ns`` (monotonic by default).
 
     State after polling: ``kind`` ('px4'/'ardupilot'), ``mode``, ``armed``, ``last_heartbeat_ns`` and the latest
-    ``attitude``, ``local_position``, ``global_position``; ``acks`` maps command id -> the latest CommandAck.
-    ``on_message(t_ns, msg)`` is called for every accepted message (the recorder uses it).
+    ``attitude``, ``local_position``, ``global_position``; ``landed_state`` (None when unknown or too old);
+    ``acks`` maps command id -> the latest CommandAck. ``on_message(t_ns, msg)`` is called for every accepted
+    message (the recorder uses it). Once :meth:`request_streams` has been called, :meth:`tick` keeps those streams
+    alive; ``stream_rerequests`` counts the times it asked again and ``last_rerequest`` says why it did last.
     """
 
     def __init__(
@@ -705,8 +758,9 @@ class MavlinkLink:
         self.attitude: AttitudeTelemetry | None = None
         self.local_position: LocalPositionTelemetry | None = None
         self.global_position: GlobalPositionTelemetry | None = None
-        # EXTENDED_SYS_STATE: "on_ground", "in_air", "takeoff" or "landing"; None until the autopilot says
-        self.landed_state: str | None = None
+        # EXTENDED_SYS_STATE: "on_ground", "in_air", "takeoff" or "landing" and its arrival (landed_state)
+        self._landed_state: str | None = None
+        self._landed_state_ns: int | None = None
         self.acks: dict[int, CommandAck] = {}
         self.mode_changes: list[tuple[int, str | None, str]] = []
         # (mode, armed) of every heartbeat not yet taken (take_heartbeats): a mode shown between two looks is kept
@@ -719,6 +773,14 @@ class MavlinkLink:
         self.n_lost = 0  # times it was lost (a reconnect within one look of the loop leaves this behind)
         self.last_lost: str | None = None  # why it was lost the last time
         self._reconnect_at_ns = 0
+        # the streams asked for (request_streams) and kept alive (tick): when each was last asked for, how many times
+        # in a row it was asked for again without arriving, when they were last asked for again and why
+        self._streams_asked_ns: dict[str, int] = {}
+        self._stream_misses: dict[str, int] = {}
+        self._rerequest_ns: int | None = None
+        self._reboots_seen = 0
+        self.stream_rerequests = 0
+        self.last_rerequest: str | None = None
 
     # ------------------------------------------------------------------ life cycle
     def open(self) -> MavlinkLink:
@@ -886,7 +948,19 @@ class MavlinkLink:
         elif isinstance(rec, CommandAck):
             self.acks[rec.command] = rec
         elif isinstance(rec, LandedStateTelemetry):
-            self.landed_state = None if rec.landed_state == "undefined" else rec.landed_state
+            self._landed_state = None if rec.landed_state == "undefined" else rec.landed_state
+            self._landed_state_ns = rec.t_ns
+
+    @property
+    def landed_state(self) -> str | None:
+        """The landed state of the last EXTENDED_SYS_STATE ("on_ground", "in_air", "takeoff", "landing"); None
+        until the autopilot says, when it says "undefined", and when that report is older than
+        ``config.landed_state_max_age_s`` (the supervisor treats None as unknown instead of acting on a stale one)."""
+        if self._landed_state_ns is None:
+            return None
+        if self.clock_ns() - self._landed_state_ns > self.config.landed_state_max_age_s * 1e9:
+            return None
+        return self._landed_state
 
     def take_heartbeats(self) -> tuple[tuple[str, bool], ...]:
         """(mode, armed) of every heartbeat received since the last call, oldest first: the supervisor sees a mode
@@ -912,13 +986,65 @@ class MavlinkLink:
 
     # ----------------------------------------------------------------------- send
     def tick(self) -> bool:
-        """Send our heartbeat when due (1 Hz); return whether one was sent."""
+        """Send our heartbeat when due (1 Hz) and keep the streams asked for alive (:meth:`_keep_streams`); return
+        whether a heartbeat was sent."""
         now = self.clock_ns()
+        self._keep_streams(now)
         if now < self._next_heartbeat_ns:
             return False
         self.conn.mav.heartbeat_send(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE)
         self._next_heartbeat_ns = now + int(self.config.heartbeat_period_s * 1e9)
         return True
+
+    def _keep_streams(self, now: int) -> None:
+        """Ask for every configured stream again when the autopilot has rebooted (its boot clock stepped back) or
+        one of them is silent while its heartbeats arrive (the limits: ``STREAM_*`` above). An ArduPilot that
+        rebooted forgets SET_MESSAGE_INTERVAL and streams nothing to the link again (a reboot in a session or between
+        two); PX4 streams by default, and asking again does no harm there. Nothing before :meth:`request_streams`
+        (the link does not ask for streams nobody wanted)."""
+        if not self._streams_asked_ns or self.lost is not None:
+            return
+        if self._rerequest_ns is not None and now - self._rerequest_ns < STREAM_REREQUEST_MIN_S * 1e9:
+            return
+        why = self._why_ask_again(now)
+        if why is None:
+            return
+        self._rerequest_ns = now
+        self.stream_rerequests += 1
+        self.last_rerequest = why
+        self.request_streams()
+
+    def _why_ask_again(self, now: int) -> str | None:
+        """Why the streams should be asked for again now (:meth:`_keep_streams`), or None."""
+        dec = self.decoder
+        if dec.reboots != self._reboots_seen:
+            before, after, before_ns = dec.last_reboot
+            self._reboots_seen = dec.reboots
+            self._stream_misses.clear()
+            # asked for after the old boot's last stamped message (it was silent): what comes now is the new boot's
+            # answer to that request, not a sign that it needs one
+            if before_ns >= max(self._streams_asked_ns.values()):
+                return f"the autopilot rebooted (time_boot_ms went back from {before} to {after} ms)"
+        if self.last_heartbeat_ns is None or now - self.last_heartbeat_ns > STREAM_HEARTBEAT_FRESH_S * 1e9:
+            return None
+        silent = []
+        for name, hz in self.config.streams_hz.items():
+            asked, last = self._streams_asked_ns[name], dec.last_ns.get(name)
+            if last is not None and last >= asked:
+                self._stream_misses[name] = 0  # it came after the last request
+            misses = self._stream_misses.get(name, 0)
+            timeout_s = min(max(STREAM_SILENCE_PERIODS / hz, STREAM_SILENCE_MIN_S) * 2.0**misses,
+                            STREAM_REREQUEST_MAX_S)
+            if now - max(asked, last or asked) > timeout_s * 1e9:
+                silent.append((name, asked, last))
+                self._stream_misses[name] = min(misses + 1, 16)
+        if not silent:
+            return None
+        name, asked, last = silent[0]
+        more = f" (and {', '.join(n for n, _, _ in silent[1:])})" if len(silent) > 1 else ""
+        since = (f"silent for {(now - last) * 1e-9:.1f} s" if last is not None
+                 else f"not received {(now - asked) * 1e-9:.1f} s after asking")
+        return f"{name}{more} {since} while the autopilot's heartbeats arrive"
 
     def _target_or_raise(self) -> tuple[int, int]:
         if self.target is None:
@@ -931,13 +1057,16 @@ class MavlinkLink:
         self.conn.mav.command_long_send(sysid, compid, command, 0, *p)
 
     def request_streams(self) -> None:
-        """Ask for each configured message at its rate with MAV_CMD_SET_MESSAGE_INTERVAL."""
+        """Ask for each configured message at its rate with MAV_CMD_SET_MESSAGE_INTERVAL (and from now on keep
+        them alive: :meth:`tick`)."""
         mavlink = _mavutil().mavlink
+        now = self.clock_ns()
         for name, hz in self.config.streams_hz.items():
             msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
             if msg_id is None:
                 raise ConfigError(f"MavlinkConfig.streams_hz: unknown message {name!r}")
             self.command_long(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            self._streams_asked_ns[name] = now
 
     def send_velocity(self, velocity_enu_mps, yaw_rate_enu_radps: float = 0.0) -> SetpointSent:
         """Send one velocity + yaw-rate setpoint given in world ENU (converted to NED here, once)."""

@@ -12,7 +12,9 @@ It speaks pymavlink the way the real autopilots do, with the vehicle's answer fr
   setpoint stream (> 1 s at >= 2 Hz) and falls back to AUTO.LOITER after 1 s without setpoints;
 - MAV_CMD_DO_SET_MODE is answered with COMMAND_ACK (accepted / denied);
 - with a signing key, unsigned or badly signed messages are dropped (counted in ``rejected_unsigned``);
-- messages addressed to another system id are ignored.
+- messages addressed to another system id are ignored;
+- :meth:`AutopilotSim.reboot` forgets every SET_MESSAGE_INTERVAL and restarts the boot clock (``time_boot_ms``), as
+  a real reboot does; it may be silent meanwhile (``down_s``).
 
 It deliberately encodes modes with pymavlink's own tables (``mode_mapping_acm``, ``px4_map``), not with the
 project's ``hw.mavlink``, so that the two sides do not share a bug. Runs in a background thread, stops by itself
@@ -143,11 +145,10 @@ class AutopilotSim:
         self.landed_state = mavlink.MAV_LANDED_STATE_IN_AIR  # what EXTENDED_SYS_STATE reports (set_landed)
         self.odometry: list[tuple[float, dict]] = []  # ODOMETRY received (external navigation)
         self.odometry_refused = 0
-        self.intervals_s: dict[int, float] = {}
-        if kind == "px4":  # PX4's onboard link streams by default
-            for mid, hz in ((mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0), (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0)):
-                self.intervals_s[mid] = 1.0 / hz
+        self.intervals_s: dict[int, float] = self._default_intervals()
         self._next_send: dict[int, float] = {}
+        self._boot_s = 0.0  # sim time of the last boot: time_boot_ms counts from it
+        self._down_until_s = 0.0  # rebooting: nothing sent, nothing received before this sim time
         self.setpoints: list[ReceivedSetpoint] = []
         self.commands: list[tuple[float, int, tuple, int]] = []  # (t, command, params, result)
         self.heartbeats_from_companion: list[tuple[float, int, int, int]] = []  # (t, sys, comp, type)
@@ -178,6 +179,25 @@ class AutopilotSim:
     def now(self) -> float:
         return time.monotonic() - self._t0
 
+    def _default_intervals(self) -> dict[int, float]:
+        """What streams at boot, before any SET_MESSAGE_INTERVAL: nothing on ArduCopter (to a new link), PX4's
+        onboard link its default set."""
+        if self.kind != "px4":
+            return {}
+        return {mavlink.MAVLINK_MSG_ID_ATTITUDE: 1.0 / 20.0, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1.0 / 20.0}
+
+    def reboot(self, down_s: float = 0.0) -> float:
+        """Reboot the autopilot's MAVLink side: every message interval asked for is forgotten and ``time_boot_ms``
+        restarts from 0 when it is back, ``down_s`` later (silent meanwhile: no heartbeat, commands lost). Mode,
+        armed state and the vehicle's motion are kept (the reboot is the link's, not the flight's). Returns the sim
+        time of the reboot."""
+        with self._lock:
+            now = self.now()
+            self.intervals_s = self._default_intervals()
+            self._next_send = {}
+            self._boot_s = self._down_until_s = now + float(down_s)
+            return now
+
     def pilot_set_mode(self, mode: str) -> None:
         """A pilot's RC mode switch (not over this link)."""
         with self._lock:
@@ -206,16 +226,18 @@ class AutopilotSim:
             with self._lock:
                 self.model.step(0.0, None, max(now, self.model.t_s))
                 st = self.model.state()
-            if self.send_enabled:
+                # (under the lock: a reboot from another thread comes between two sends, not inside one)
+                up, boot_s, intervals = now >= self._down_until_s, self._boot_s, list(self.intervals_s.items())
+            if self.send_enabled and up:
                 if now >= next_hb:
                     self._send_heartbeat(st)
                     # 1 Hz unless the companion asked for HEARTBEAT (id 0) faster with SET_MESSAGE_INTERVAL
                     next_hb = now + min(1.0, self.intervals_s.get(mavlink.MAVLINK_MSG_ID_HEARTBEAT, 1.0))
-                for mid, period in list(self.intervals_s.items()):
+                for mid, period in intervals:
                     if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
                         continue
                     if now >= self._next_send.get(mid, 0.0):
-                        self._send_stream(mid, st, now)
+                        self._send_stream(mid, st, now, boot_s)
                         self._next_send[mid] = now + period
             time.sleep(0.002)
 
@@ -227,6 +249,8 @@ class AutopilotSim:
                 return  # nobody listening yet (ICMP port unreachable on loopback)
             if msg is None:
                 return
+            if now < self._down_until_s:
+                continue  # rebooting: nobody is listening
             self._handle(msg, now)
 
     def _for_me(self, msg) -> bool:
@@ -306,8 +330,8 @@ class AutopilotSim:
             autopilot = mavlink.MAV_AUTOPILOT_PX4
         self.conn.mav.heartbeat_send(self.vehicle_type, autopilot, base, custom, mavlink.MAV_STATE_ACTIVE)
 
-    def _send_stream(self, mid: int, st, now: float) -> None:
-        tb = int(now * 1000)
+    def _send_stream(self, mid: int, st, now: float, boot_s: float) -> None:
+        tb = int((now - boot_s) * 1000)
         p, v = st.position_enu_m, st.velocity_enu_mps
         if mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             self.conn.mav.local_position_ned_send(tb, p[1], p[0], -p[2], v[1], v[0], -v[2])
@@ -347,6 +371,8 @@ def _sim_proc(kind: str, port: int, kwargs: dict, conn) -> None:
             elif cmd == "landed":
                 sim.landed_state = int(arg)
                 conn.send(("ok", sim.now() + sim._t0))
+            elif cmd == "reboot":
+                conn.send(("ok", sim.reboot(arg) + sim._t0))
             elif cmd == "query":
                 with sim._lock:
                     st = sim.model.state()
@@ -399,6 +425,10 @@ class SimProcess:
     def set_landed(self, state: int) -> float:
         """The MAV_LANDED_STATE EXTENDED_SYS_STATE reports from now on; returns time.monotonic()."""
         return self._ask("landed", state)
+
+    def reboot(self, down_s: float = 0.0) -> float:
+        """Reboot the autopilot (:meth:`AutopilotSim.reboot`); returns the time.monotonic() of the reboot."""
+        return self._ask("reboot", down_s)
 
     def query(self) -> dict:
         return self._ask("query")

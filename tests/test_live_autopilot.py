@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import time
 
 import numpy as np
@@ -300,6 +301,53 @@ def test_imu_silence_holds_then_asks_for_loiter(rig):
     assert rig.sim.query()["mode"] == "LOITER"
     assert rep.counters["vn200"]["rate_hz"] > 150  # it was a 200 Hz stream before
     rig.restore()
+
+
+def _session_over_a_reboot(rig, in_session: bool):
+    """A session in which the simulator reboots (1 s after commanding starts), or one started right after it
+    rebooted; on until ATTITUDE has been back for 1.5 s. Returns (report, marks: reboot, back = the first ATTITUDE
+    of the new boot, ns)."""
+    link = rig.app.link
+    marks: dict = {}
+    if not in_session:
+        marks["reboot"] = int(rig.sim.reboot() * 1e9)
+
+    def tick(app, now):
+        marks.setdefault("t0", now)
+        d = app.last_decision
+        if "active" not in marks and d is not None and str(d.state) == "active":
+            marks["active"] = now
+        if in_session and "reboot" not in marks and "active" in marks and now - marks["active"] > 1e9:
+            marks["reboot"] = int(rig.sim.reboot() * 1e9)
+        att = link.attitude
+        if "reboot" in marks and "back" not in marks and att is not None and att.t_ns > marks["reboot"] + 100_000_000:
+            marks["back"], marks["back_time_boot_ms"] = att.t_ns, att.time_boot_ms
+        if ("back" in marks and now - marks["back"] > 1.5e9) or now - marks["t0"] > 40e9:
+            app.stop()
+
+    rig.app.on_tick = tick
+    rig.app._stop = False
+    rep = rig.app.run(duration_s=40.0, hand_over=False)
+    return rep, marks
+
+
+def test_telemetry_comes_back_after_the_autopilot_reboots_in_a_session_and_between_two(rig):
+    """Before: the streams were asked for once, when the app first met the autopilot; a rebooted ArduCopter forgets
+    SET_MESSAGE_INTERVAL, so ATTITUDE (the heading alignment's input), LOCAL_POSITION_NED and EXTENDED_SYS_STATE
+    stopped for good, in that session and in every later one on the link, while its heartbeats went on. Now the
+    link asks again (2 s of silence while heartbeats arrive), and the session's first time is an event."""
+    for in_session in (True, False):
+        rep, m = _session_over_a_reboot(rig, in_session)
+        assert "back" in m, (in_session, m, rep.events)
+        # asked again after 2 s of silence, answered at once; the stamps are the new boot's
+        assert m["back"] - m["reboot"] < 3.5e9 and m["back_time_boot_ms"] < 3500, (in_session, m)
+        asked = [e for _, e in rep.events if e.startswith("autopilot telemetry asked for again")]
+        assert len(asked) == 1 and re.fullmatch(
+            r"autopilot telemetry asked for again \(MAV_CMD_SET_MESSAGE_INTERVAL\): [A-Z_]+ (\(and [A-Z_, ]+\) )?"
+            r"silent for \d\.\d s while the autopilot's heartbeats arrive; later ones are counted", asked[0]), asked
+        assert rep.counters["stream_rerequests"] >= 1
+        assert rig.app.link.landed_state == "in_air"  # EXTENDED_SYS_STATE is back too
+        rig.restore()
 
 
 def test_no_network_listener_but_the_configured_ones(rig):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import time
 import tty
 
@@ -584,3 +585,220 @@ def test_boot_clock_map_takes_the_sample_time_from_the_latency_floor():
     assert np.max(errors) < 3.0 and np.median(errors) < 2.5  # ms, against arrival jitter of up to ~100 ms
     # the autopilot rebooted: its stamps start again, and so does the map
     assert m.update(offset_ns + 99_000_000_000, 10) == offset_ns + 99_000_000_000
+
+
+# ------------------------------------------------------------------- the link's upkeep, on a test clock and a fake wire
+class _FakeAutopilot:
+    """The autopilot's end of a link, held in the test: what the link sends is recorded, what it reads is queued
+    (real pymavlink messages from system 1 component 1, an ArduCopter), and the clock is the test's (ns)."""
+
+    def __init__(self) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+        self.mav2 = mav2
+        self._enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+        self._inbox: list = []
+        self.t_ns = 1_000_000_000_000
+        self.intervals: list[tuple[int, int, float]] = []  # SET_MESSAGE_INTERVAL received: (t_ns, message id, us)
+        self.port = None
+
+        def command_long_send(_sys, _comp, command, _conf, p1, p2, *_rest) -> None:
+            if command == mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+                self.intervals.append((self.t_ns, int(p1), p2))
+
+        self.mav = type("Mav", (), {"command_long_send": staticmethod(command_long_send),
+                                    "heartbeat_send": staticmethod(lambda *a: None)})()
+
+    def clock_ns(self) -> int:
+        return self.t_ns
+
+    def recv_msg(self):
+        return self._inbox.pop(0) if self._inbox else None
+
+    def send(self, msg) -> None:
+        msg.pack(self._enc)
+        self._inbox.append(msg)
+
+    def heartbeat(self) -> None:
+        self.send(self.mav2.MAVLink_heartbeat_message(2, 3, 89 | 128, 4, 4, 3))  # ArduCopter, GUIDED, armed
+
+    def attitude(self, time_boot_ms: int) -> None:
+        self.send(self.mav2.MAVLink_attitude_message(time_boot_ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+    def landed(self, state: int) -> None:
+        self.send(self.mav2.MAVLink_extended_sys_state_message(0, state))
+
+    def rounds(self) -> list[int]:
+        """When the link asked for the streams (one time per round of requests)."""
+        return sorted({t for t, _, _ in self.intervals})
+
+
+def _fake_link(ap: _FakeAutopilot, **cfg) -> MavlinkLink:
+    link = MavlinkLink(MavlinkConfig(**cfg), clock_ns=ap.clock_ns)
+    link._conn = ap
+    ap.heartbeat()
+    link.poll()
+    assert link.kind == "ardupilot"
+    return link
+
+
+def _run(link: MavlinkLink, ap: _FakeAutopilot, seconds: float, feed=None, dt_s: float = 0.05) -> None:
+    """``seconds`` of the loop on the test clock: ``feed(k)`` queues what the autopilot sends in step k, then the link
+    ticks and polls, as the live loop does."""
+    for k in range(round(seconds / dt_s)):
+        ap.t_ns += int(dt_s * 1e9)
+        if feed is not None:
+            feed(k)
+        link.tick()
+        link.poll()
+
+
+def test_a_stream_that_never_comes_is_asked_for_again_ever_less_often():
+    # a message the autopilot cannot send (here VFR_HUD never comes) must not flood the link with requests: the
+    # first one again after 2 s, then after 4, 8, 16 and at most every 30 s; every round asks for all the streams
+    ap = _FakeAutopilot()
+    link = _fake_link(ap, streams_hz={"ATTITUDE": 20.0, "VFR_HUD": 4.0})
+    _run(link, ap, 5.0)  # no request yet: the link does not ask for streams nobody asked for
+    assert ap.intervals == [] and link.stream_rerequests == 0
+    link.request_streams()
+    t0 = ap.t_ns
+    boot = [0]
+
+    def feed(k: int) -> None:
+        boot[0] += 50
+        ap.attitude(boot[0])
+        if k % 20 == 0:
+            ap.heartbeat()
+
+    _run(link, ap, 150.0, feed)
+    rounds = [(t - t0) * 1e-9 for t in ap.rounds()]
+    assert rounds[0] == 0.0 and len(ap.intervals) == 2 * len(rounds)
+    np.testing.assert_allclose(np.diff(rounds), [2.05, 4.05, 8.05, 16.05, 30.05, 30.05, 30.05], atol=0.06)
+    assert link.stream_rerequests == len(rounds) - 1 == 7
+    assert link.last_rerequest == "VFR_HUD not received 30.1 s after asking while the autopilot's heartbeats arrive"
+    assert link.attitude.time_boot_ms == boot[0]  # the one that comes was never in question
+
+
+def test_streams_are_asked_for_again_once_the_autopilot_is_heard_again_and_after_a_reboot():
+    ap = _FakeAutopilot()
+    link = _fake_link(ap, streams_hz={"ATTITUDE": 20.0, "HEARTBEAT": 1.0})
+    link.request_streams()
+    boot = [600_000]
+
+    def streaming(k: int) -> None:
+        boot[0] += 50
+        ap.attitude(boot[0])
+        if k % 20 == 0:
+            ap.heartbeat()
+
+    _run(link, ap, 10.0, streaming)
+    assert link.stream_rerequests == 0 and len(ap.rounds()) == 1  # all arriving: asked once
+    # the autopilot is gone (no heartbeat): nothing asked for however long the streams are silent ...
+    _run(link, ap, 20.0)
+    assert link.stream_rerequests == 0
+    # ... and back without its streams (a reboot): asked for again as soon as its heartbeat is heard
+    t_back = ap.t_ns
+    _run(link, ap, 0.2, lambda k: ap.heartbeat() if k == 0 else None)
+    assert link.stream_rerequests == 1 and ap.rounds()[-1] - t_back <= 0.1e9
+    assert link.last_rerequest == "ATTITUDE silent for 20.1 s while the autopilot's heartbeats arrive"
+    # its boot clock starts again (a reboot seen in the stamps, the streams still coming at the rates it boots
+    # with): asked for again at once; a stamp a little back (another message type's) is no reboot
+    _run(link, ap, 5.0, streaming)
+    n = link.stream_rerequests
+    ap.attitude(boot[0] - 200)
+    _run(link, ap, 0.1)
+    assert link.stream_rerequests == n and link.decoder.reboots == 0
+    before = boot[0]
+    boot[0] = 3_000
+    t_reboot = ap.t_ns
+    _run(link, ap, 1.0, streaming)
+    assert link.decoder.reboots == 1 and link.stream_rerequests == n + 1 and ap.rounds()[-1] - t_reboot <= 0.1e9
+    assert link.last_rerequest == (f"the autopilot rebooted (time_boot_ms went back from {before - 200} to 3050 ms)")
+    _run(link, ap, 10.0, streaming)
+    assert link.stream_rerequests == n + 1  # and not again while everything arrives
+
+
+def test_the_landed_state_ages_out():
+    # before: the last EXTENDED_SYS_STATE held for ever, so an autopilot that stopped reporting it left a stale
+    # "in_air" or "on_ground" deciding in the supervisor
+    ap = _FakeAutopilot()
+    link = _fake_link(ap)
+    assert link.landed_state is None  # nothing said yet
+    ap.landed(mavutil.mavlink.MAV_LANDED_STATE_IN_AIR)
+    link.poll()
+    _run(link, ap, 3.0)
+    assert link.landed_state == "in_air"  # 3 s old: still holds (landed_state_max_age_s 3 s)
+    _run(link, ap, 0.05)
+    assert link.landed_state is None  # older: unknown
+    ap.landed(mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND)
+    link.poll()
+    assert link.landed_state == "on_ground"
+    ap.landed(mavutil.mavlink.MAV_LANDED_STATE_UNDEFINED)
+    link.poll()
+    assert link.landed_state is None
+    # configurable, and never shorter than the period of the stream asked for
+    link = _fake_link(ap, landed_state_max_age_s=1.5)
+    ap.landed(mavutil.mavlink.MAV_LANDED_STATE_IN_AIR)
+    link.poll()
+    _run(link, ap, 1.45)
+    assert link.landed_state == "in_air"
+    _run(link, ap, 0.1)
+    assert link.landed_state is None
+    with pytest.raises(ValueError, match=r"landed_state_max_age_s \(0\.5 s\) must be longer than the period of the "
+                       r"EXTENDED_SYS_STATE stream asked for \(1 s at 1 Hz\)"):
+        MavlinkConfig(landed_state_max_age_s=0.5)
+    assert MavlinkConfig(landed_state_max_age_s=0.5, streams_hz={"ATTITUDE": 20.0}).landed_state_max_age_s == 0.5
+
+
+# ------------------------------------------------------------------------- the autopilot reboots (the simulator)
+def _interval_ids(cfg: MavlinkConfig) -> set[int]:
+    return {getattr(mavutil.mavlink, f"MAVLINK_MSG_ID_{n}") for n in cfg.streams_hz}
+
+
+@pytest.mark.parametrize("down_s", [0.0, 2.0])
+def test_arducopter_streams_come_back_after_it_reboots(port, down_s):
+    # before: streams were asked for once; a rebooted ArduCopter forgets SET_MESSAGE_INTERVAL and streamed nothing
+    # again, its heartbeats going on
+    cfg = MavlinkConfig(url=f"udpin:127.0.0.1:{port}")
+    with MavlinkLink(cfg) as link, AutopilotSim("arducopter", port) as sim:
+        link.wait_autopilot(5.0)
+        link.request_streams()
+        assert _until(link, lambda: link.attitude is not None and link.landed_state == "in_air")
+        _pump(link, 1.0)
+        assert link.stream_rerequests == 0
+        t_reboot = sim.reboot(down_s)
+        t_reboot_ns = int((sim._t0 + t_reboot) * 1e9)  # the link's clock (monotonic)
+        assert _until(link, lambda: link.attitude.t_ns > t_reboot_ns + 100_000_000, timeout_s=down_s + 5.0)
+        back = sim.now() - t_reboot
+        assert down_s <= back < down_s + 3.5  # silent for 2 s (heartbeats heard), then asked for again
+        assert link.attitude.time_boot_ms <= (back - down_s) * 1000 + 100  # a fresh boot's
+        # once; twice when the first went out in the last moments of the reboot, its last heartbeat not yet 2 s old
+        n = link.stream_rerequests
+        assert n == 1 or (down_s > 0 and n == 2), link.last_rerequest
+        assert re.fullmatch(r"[A-Z_]+ (\(and [A-Z_, ]+\) )?silent for \d\.\d s while the autopilot's heartbeats arrive",
+                            link.last_rerequest)
+        # everything asked for again, the 5 Hz heartbeat too
+        assert _until(link, lambda: set(sim.intervals_s) == _interval_ids(cfg))
+        assert _until(link, lambda: link.landed_state == "in_air")
+        _pump(link, 2.5)
+        assert link.stream_rerequests == n  # and not again when the streams come back with a fresh boot's stamps
+
+
+def test_px4_reboot_is_seen_in_its_boot_clock(port):
+    # PX4 streams its default set at once after a reboot: nothing goes silent but what was asked beyond it; the
+    # boot clock going back tells at once
+    cfg = MavlinkConfig(url=f"udpin:127.0.0.1:{port}")
+    with MavlinkLink(cfg) as link, AutopilotSim("px4", port) as sim:
+        link.wait_autopilot(5.0)
+        link.request_streams()
+        assert _until(link, lambda: link.landed_state == "in_air")
+        _pump(link, 1.5)
+        assert link.stream_rerequests == 0
+        sim.reboot()
+        t0 = time.monotonic()
+        assert _until(link, lambda: link.stream_rerequests == 1)
+        assert time.monotonic() - t0 < 1.0 and link.last_rerequest.startswith("the autopilot rebooted (time_boot_ms")
+        assert _until(link, lambda: set(sim.intervals_s) == _interval_ids(cfg))
+        assert _until(link, lambda: link.landed_state == "in_air")
+        _pump(link, 2.5)
+        assert link.stream_rerequests == 1
