@@ -653,7 +653,7 @@ class MavlinkConfig(StrictConfig):
     signing_key_file: MAVLink 2 signing key (64 hex digits or 32 bytes); when set every message sent is signed and
         every unsigned or badly signed message received is dropped.
     allow_arm: the link may send an arm command (never otherwise).
-    landed_state_max_age_s: how long EXTENDED_SYS_STATE's landed state holds; older, it is unknown (None).
+    landed_state_max_age_s: how long EXTENDED_SYS_STATE's landed state holds; older, it is "stale".
     """
 
     url: str = "udpin:127.0.0.1:14540"
@@ -668,9 +668,9 @@ class MavlinkConfig(StrictConfig):
     signing_link_id: int = Field(1, ge=0, le=255)
     allow_arm: bool = False
     landed_state_max_age_s: float = Field(
-        3.0, gt=0.0, description="the landed state is unknown (None) when the last EXTENDED_SYS_STATE is older than "
-        "this (s): an autopilot that stopped reporting it must not leave a stale in_air / on_ground deciding; "
-        "3 s is three periods of its default 1 Hz stream")
+        3.0, gt=0.0, description="the landed state is 'stale' (the engagement waits) when the last EXTENDED_SYS_STATE "
+        "is older than this (s): an autopilot that stopped reporting it must not leave an old in_air / on_ground "
+        "deciding; 3 s is three periods of its default 1 Hz stream")
 
     @field_validator("url")
     @classmethod
@@ -732,7 +732,7 @@ class MavlinkLink:
     to keep the heartbeat going; every time is on ``clock_ns`` (monotonic by default).
 
     State after polling: ``kind`` ('px4'/'ardupilot'), ``mode``, ``armed``, ``last_heartbeat_ns`` and the latest
-    ``attitude``, ``local_position``, ``global_position``; ``landed_state`` (None when unknown or too old);
+    ``attitude``, ``local_position``, ``global_position``; ``landed_state`` (None when not reported, "stale");
     ``acks`` maps command id -> the latest CommandAck. ``on_message(t_ns, msg)`` is called for every accepted
     message (the recorder uses it). Once :meth:`request_streams` has been called, :meth:`tick` keeps those streams
     alive; ``stream_rerequests`` counts the times it asked again and ``last_rerequest`` says why it did last.
@@ -954,12 +954,13 @@ class MavlinkLink:
     @property
     def landed_state(self) -> str | None:
         """The landed state of the last EXTENDED_SYS_STATE ("on_ground", "in_air", "takeoff", "landing"); None
-        until the autopilot says, when it says "undefined", and when that report is older than
-        ``config.landed_state_max_age_s`` (the supervisor treats None as unknown instead of acting on a stale one)."""
-        if self._landed_state_ns is None:
+        until the autopilot says and when it says "undefined" (an autopilot that does not report it); "stale" when
+        the last report is older than ``config.landed_state_max_age_s``: it did report and stopped, so the state is
+        not known, and the supervisor waits for it rather than act on an old one or on none."""
+        if self._landed_state_ns is None or self._landed_state is None:
             return None
         if self.clock_ns() - self._landed_state_ns > self.config.landed_state_max_age_s * 1e9:
-            return None
+            return "stale"
         return self._landed_state
 
     def take_heartbeats(self) -> tuple[tuple[str, bool], ...]:

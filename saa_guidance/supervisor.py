@@ -122,7 +122,8 @@ class SupervisorInputs:
 
     autopilot_kind: 'px4' or 'ardupilot' (None before the first heartbeat). setpoint_enu_mps / yaw_rate_radps:
     the guidance output (world ENU), None when guidance has nothing. landed_state: what the autopilot says of the
-    vehicle (None when it has not said, or says "undefined": the engagement then does not wait for it).
+    vehicle (None when it has not said, or says "undefined": the engagement then does not wait for it; "stale" when
+    it said and stopped: the engagement waits).
     """
 
     t_ns: int
@@ -136,7 +137,9 @@ class SupervisorInputs:
     setpoint_enu_mps: np.ndarray | None = None
     yaw_rate_radps: float = 0.0
     nav_reason: str = ""
-    landed_state: str | None = None  # "on_ground", "in_air", "takeoff", "landing" (EXTENDED_SYS_STATE); None: unknown
+    # "on_ground", "in_air", "takeoff", "landing" (EXTENDED_SYS_STATE); None: not reported (the engagement does not
+    # wait for it); "stale": reported, then no more (the engagement waits, as for the ground)
+    landed_state: str | None = None
     # (mode, armed) of every autopilot heartbeat since the previous step, oldest first: several arrive between two
     # steps when the loop stalls or a switch is flicked and back, and the last one alone would hide the mode left
     heartbeats_seen: tuple[tuple[str, bool], ...] = ()
@@ -193,7 +196,8 @@ class SupervisorDecision:
 
 
 # landed states in which the supervisor does not ask for OFFBOARD/GUIDED, and how the reason says them
-_NOT_IN_AIR = {"on_ground": "on the ground", "takeoff": "taking off", "landing": "landing"}
+_NOT_IN_AIR = {"on_ground": "on the ground", "takeoff": "taking off", "landing": "landing",
+               "stale": "landed state no longer reported"}
 
 
 class Supervisor:

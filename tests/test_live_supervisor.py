@@ -380,6 +380,10 @@ def test_take_off_is_the_pilots_guided_is_asked_for_once_in_the_air(kind):
     w.landed = "takeoff"
     w.run(sup, 0.5)
     assert w.requests == [] and sup.reason.startswith("vehicle taking off: waiting")
+    w.landed = "stale"  # it reported and stopped (hw.mavlink: older than landed_state_max_age_s): not known, wait
+    w.run(sup, 0.5)
+    assert w.requests == [] and sup.reason == ("vehicle landed state no longer reported: waiting for it to be in the "
+                                               f"air before asking for {mode}")
     w.landed = "in_air"
     w.run(sup, 1.0)
     assert [m for _, m in w.requests] == [mode] and sup.state == SupervisorState.ACTIVE

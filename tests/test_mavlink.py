@@ -729,7 +729,7 @@ def test_the_landed_state_ages_out():
     _run(link, ap, 3.0)
     assert link.landed_state == "in_air"  # 3 s old: still holds (landed_state_max_age_s 3 s)
     _run(link, ap, 0.05)
-    assert link.landed_state is None  # older: unknown
+    assert link.landed_state == "stale"  # older: reported, then no more (the supervisor waits)
     ap.landed(mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND)
     link.poll()
     assert link.landed_state == "on_ground"
@@ -743,7 +743,7 @@ def test_the_landed_state_ages_out():
     _run(link, ap, 1.45)
     assert link.landed_state == "in_air"
     _run(link, ap, 0.1)
-    assert link.landed_state is None
+    assert link.landed_state == "stale"
     with pytest.raises(ValueError, match=r"landed_state_max_age_s \(0\.5 s\) must be longer than the period of the "
                        r"EXTENDED_SYS_STATE stream asked for \(1 s at 1 Hz\)"):
         MavlinkConfig(landed_state_max_age_s=0.5)
