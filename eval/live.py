@@ -547,6 +547,7 @@ class LiveApp:
         self.last_decision = None
         self.last_guidance = None
         self._link_lost: str | None = None
+        self._twin_told = False  # a second vehicle with the autopilot's ids (an event once a session)
         self._n_lost_seen = 0  # the link's n_lost at the last look
         self._rerequests_base = 0  # the link's stream_rerequests at the start of this session
         self._rerequest_told = False  # the session's first one is an event
@@ -763,6 +764,7 @@ class LiveApp:
         self.link.take_heartbeats()  # those of an earlier session or between sessions are not this one's
         self._n_lost_seen = self.link.n_lost  # (and so are the link's losses)
         self._rerequests_base, self._rerequest_told = getattr(self.link, "stream_rerequests", 0), False
+        self._twin_told = False
         self.guidance = None
         self.nav_origin = None  # set when the supervisor first has control (the mission is relative to it)
         if self.link.heartbeat is None:
@@ -873,6 +875,8 @@ class LiveApp:
             "mavlink_ignored": {f"{k[0]}:{k[1]}": v for k, v in self.link.decoder.ignored.items()} if self.link else {},
             "setpoints_sent": self.link.n_setpoints if self.link else 0,
             "stream_rerequests": getattr(self.link, "stream_rerequests", 0) - self._rerequests_base,
+            "mavlink_foreign_datagrams": sum(getattr(self.link, "foreign_datagrams", {}).values()),
+            "mavlink_twin_datagrams": getattr(self.link, "twin_datagrams", 0),
             "setpoints_limited": self.report.setpoints_limited,
             "rejected_signatures": self.link.rejected_signatures if self.link else 0,
             "recording_dropped": self.bag.dropped if self.bag else 0,
@@ -944,6 +948,13 @@ class LiveApp:
         if lost != self._link_lost:
             self._event(now, f"autopilot link {lost}: reconnecting" if lost else "autopilot link reconnected")
             self._link_lost = lost
+        twin = getattr(self.link, "twin_address", None)
+        if twin is not None and not self._twin_told:
+            # (hw.mavlink.MavlinkLink._watch_udp: its datagrams are dropped and nothing is sent to it)
+            sysid, compid = self.link.target
+            self._event(now, f"another vehicle with system {sysid} component {compid} sends from {twin[0]}:{twin[1]}: "
+                        "ignored, nothing is sent to it (give each vehicle its own SYSID_THISMAV / MAV_SYS_ID)")
+            self._twin_told = True
 
     def _watch_streams(self, now: int) -> None:
         """An event the first time in a session that the link asks for the autopilot's telemetry again (it rebooted,

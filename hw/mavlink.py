@@ -161,6 +161,15 @@ _FLU_TO_FRD = np.diag([1.0, -1.0, -1.0])
 _COV6_DIAG = (0, 6, 11, 15, 18, 20)
 
 
+def _header_ids(data: bytes) -> tuple[int, int] | None:
+    """(system id, component id) of the MAVLink message a datagram starts with; None when it starts with none."""
+    if len(data) >= 10 and data[0] == 0xFD:  # MAVLink 2: magic, len, incompat, compat, seq, sysid, compid
+        return data[5], data[6]
+    if len(data) >= 8 and data[0] == 0xFE:  # MAVLink 1: magic, len, seq, sysid, compid
+        return data[3], data[4]
+    return None
+
+
 def odometry_frd(T_world_body, v_world_mps) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The localizer's pose and velocity as MAVLink ODOMETRY carries them for ArduPilot and PX4: position in a
     local FRD frame (the world frame with y and z flipped: x forward at the localizer's start, y right, z down),
@@ -781,6 +790,13 @@ class MavlinkLink:
         self._reboots_seen = 0
         self.stream_rerequests = 0
         self.last_rerequest: str | None = None
+        # a listening UDP link (_watch_udp): the pinned autopilot's address, the last address each (sysid, compid)
+        # came from before it, datagrams dropped from other addresses, and those of them with the autopilot's ids
+        self._peer: tuple | None = None
+        self._addr_of_ids: dict[tuple[int, int], tuple] = {}
+        self.foreign_datagrams: Counter = Counter()
+        self.twin_datagrams = 0
+        self.twin_address: tuple | None = None
 
     # ------------------------------------------------------------------ life cycle
     def open(self) -> MavlinkLink:
@@ -826,8 +842,53 @@ class MavlinkLink:
                                link_id=c.signing_link_id)
         if scheme == "tcp":
             self._watch_tcp(conn)
+        if isinstance(conn, mavutil.mavudp) and conn.udp_server:
+            self._watch_udp(conn)
         self._conn = conn
         return self
+
+    def _pin_peer(self, conn) -> None:
+        """A listening UDP link, the autopilot just pinned: its address is where its ids came from (_watch_udp);
+        nothing is read from or sent to any other from now on."""
+        self._peer = self._addr_of_ids.get((self.decoder.sysid, self.decoder.compid))
+        if self._peer is not None:
+            conn.clients = {self._peer}
+            conn.clients_last_alive = {self._peer: conn.clients_last_alive.get(self._peer, time.time())}
+
+    def _watch_udp(self, conn) -> None:
+        """A listening UDP link answers every address that sent to it (pymavlink's ``mavudp`` in server mode): two
+        vehicles with one system and component id on the network would both have flown our setpoints, and their
+        telemetry would have been mixed into one. So each datagram's first message header is read for its ids; the
+        pinned autopilot's address is the one its ids came from when it was pinned (:meth:`poll`), and from then on
+        datagrams from any other address are dropped unparsed (counted in ``foreign_datagrams`` by address;
+        ``twin_datagrams`` those that carry the pinned ids) and nothing is sent to it. A vehicle that comes back at
+        another address is not taken: reopen the link (``LiveApp.reconnect``)."""
+        import errno
+
+        mavutil = _mavutil()
+
+        def recv(n=None) -> bytes:
+            while True:
+                try:
+                    data, addr = conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+                except OSError as err:
+                    if err.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                        return b""
+                    raise
+                ids = _header_ids(data)
+                if self._peer is not None and addr != self._peer:
+                    self.foreign_datagrams[addr] += 1
+                    if ids is not None and ids == self.target:
+                        self.twin_datagrams += 1
+                        self.twin_address = addr
+                    continue
+                if ids is not None:
+                    self._addr_of_ids[ids] = addr
+                conn.clients.add(addr)
+                conn.clients_last_alive[addr] = time.time()
+                return data
+
+        conn.recv = recv
 
     def _watch_tcp(self, conn) -> None:
         """pymavlink prints "EOF on TCP socket" / "Connection reset ..." on every read of a closed tcp link, and its
@@ -918,6 +979,8 @@ class MavlinkLink:
                 break
             t_ns = self.clock_ns()
             rec = self.decoder.decode(msg, t_ns)
+            if self._addr_of_ids and self._peer is None and self.decoder.pinned:
+                self._pin_peer(conn)
             if rec is None:
                 continue
             if self.on_message is not None:

@@ -350,6 +350,24 @@ def test_telemetry_comes_back_after_the_autopilot_reboots_in_a_session_and_betwe
         rig.restore()
 
 
+def test_a_second_vehicle_with_the_autopilots_ids_is_an_event_and_gets_nothing(rig):
+    """Before: the listening link answered every address that sent to it, so a second vehicle with system 1
+    component 1 on the network flew the session's setpoints too (its mode mixed into ours)."""
+    twin = SimProcess("arducopter", rig.mport, start_mode="STABILIZE").start()
+    try:
+        rep, m = rig.session(active_s=2.0, after_s=0.0)
+        qt, q = twin.query(), rig.sim.query()
+    finally:
+        twin.stop()
+    assert q["mode"] == "GUIDED" and len([s for s in q["setpoints"] if s[1] == "GUIDED"]) >= 20, rep.events
+    assert qt["setpoints"] == [] and qt["commands"] == [] and qt["mode"] == "STABILIZE"
+    told = [e for _, e in rep.events if e.startswith("another vehicle with system 1 component 1 sends from 127.0.0.1:")]
+    assert len(told) == 1 and told[0].endswith(
+        ": ignored, nothing is sent to it (give each vehicle its own SYSID_THISMAV / MAV_SYS_ID)"), rep.events
+    assert rep.counters["mavlink_twin_datagrams"] > 0
+    rig.restore()
+
+
 def test_no_network_listener_but_the_configured_ones(rig):
     lc = rig.app.cfg.live
     pids = [os.getpid()] + [w.proc.pid for w in (rig.app.nav_worker, rig.app.perc_worker) if w is not None]

@@ -332,6 +332,29 @@ def test_velocity_setpoint_reaches_the_autopilot_in_enu(port):
         np.testing.assert_allclose(link.local_position.velocity_enu_mps, st.velocity_enu_mps, atol=0.1)
 
 
+def test_a_second_vehicle_with_the_same_ids_is_neither_heard_nor_commanded(port):
+    # before: a listening UDP link (pymavlink's udpin) sends to every address that sent to it, so a second vehicle
+    # with system 1 component 1 on the network flew our setpoints too, and its heartbeats and telemetry were mixed
+    # into the pinned autopilot's (its mode taken as ours)
+    cfg = MavlinkConfig(url=f"udpin:127.0.0.1:{port}")
+    with MavlinkLink(cfg) as link, AutopilotSim("arducopter", port) as ours:
+        link.wait_autopilot(5.0)
+        link.request_streams()
+        with AutopilotSim("arducopter", port, start_mode="STABILIZE") as twin, \
+                AutopilotSim("arducopter", port, sysid=7) as other:  # another vehicle, its own id
+            _pump(link, 1.5)
+            twin.intervals_s[mavutil.mavlink.MAVLINK_MSG_ID_ATTITUDE] = 0.05  # it streams too (asked by another)
+            _pump(link, 1.5, lambda: link.send_velocity([1.0, 0.0, 0.0]))
+            assert link.mode == "LOITER" and link.heartbeat.mode == "LOITER"  # never the twin's STABILIZE
+            assert len(ours.setpoints) > 20 and twin.setpoints == [] and other.setpoints == []
+            assert twin.commands == [] and twin.heartbeats_from_companion == []
+            assert link.twin_datagrams > 20 and link.twin_address is not None
+            ports = {a[1] for a in link.foreign_datagrams}  # both dropped by address, the twin's counted as such
+            assert ports == {twin.conn.port.getsockname()[1], other.conn.port.getsockname()[1]}
+            assert link.twin_address[1] == twin.conn.port.getsockname()[1]
+            assert link.attitude is not None and link.attitude.t_ns > 0
+
+
 @pytest.mark.parametrize("transport", ["tcp", "serial"])
 def test_link_over_tcp_and_a_serial_line(transport):
     """The same link over the other two transports: TCP to a server (ArduPilot SITL, mavlink-router) and a serial
@@ -486,8 +509,9 @@ def test_other_system_ids_are_ignored(port):
         with AutopilotSim("arducopter", port) as sim1:
             hb = link.wait_autopilot(5.0)
             assert (hb.sysid, hb.kind) == (1, "ardupilot")
-            n0 = link.decoder.ignored[(2, "HEARTBEAT")]
-            assert _until(link, lambda: link.decoder.ignored[(2, "HEARTBEAT")] >= n0 + 2)
+            # once pinned, system 2's datagrams are dropped by address, unparsed (not a twin: its own id)
+            n0 = sum(link.foreign_datagrams.values())
+            assert _until(link, lambda: sum(link.foreign_datagrams.values()) >= n0 + 2) and link.twin_datagrams == 0
             assert link.mode == "LOITER" and link.kind == "ardupilot"  # system 2 is in AUTO.LOITER: never seen
             link.request_mode("GUIDED")
             assert _until(link, lambda: sim1.mode == "GUIDED")
