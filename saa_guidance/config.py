@@ -487,7 +487,9 @@ class PredictiveConfig(_Strict):
         "loose (sigma 0.6-0.9 m/s for its first 1-2 s) and it jumps by ~1 m/s from scan to scan, which flipped "
         "head-on escapes from side to side. Off: 2 s (with lead_while_returning) stopped the speed hunting behind a "
         "slow in-trail intruder whose flickering track velocity toggled the conflict, and cut LoWC rate 0.520 -> "
-        "0.482, but gave 42 envelope NMACs against 36 (13 new, 7 fixed; 1000 encounters, seed 7), s",
+        "0.482, but gave 42 envelope NMACs against 36 (13 new, 7 fixed; 1000 encounters, seed 7). Session 28, 2 s on "
+        "the issue's 1500 encounters (seed 7, 1018 inside the envelope): envelope NMACs 27 -> 31 (67, 508, 899, 1220 "
+        "new, none fixed), LoWC 659 -> 607, return p95 11.8 -> 12.4 s; still off, s",
     )
     velocity_fit_accel_mps2: float = Field(
         1.0, ge=0,
