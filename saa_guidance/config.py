@@ -174,7 +174,9 @@ class PredictiveConfig(_Strict):
         "penalty of 0.3 on best-effort candidates that pass a close track on the other side than the previous "
         "best-effort choice: 292 no longer flips (min separation 1.71 -> 1.90 m, still an NMAC: every candidate's "
         "worst margin is then about -1.26 and the change penalty keeps the lateral escape at 1.6-2.0 m/s); seed 7, "
-        "1000: envelope NMACs 14 -> 15 (849 new, none fixed), LoWC 412 -> 409, dev p95 7.60 -> 7.67 m; not adopted",
+        "1000: envelope NMACs 14 -> 15 (849 new, none fixed), LoWC 412 -> 409, dev p95 7.60 -> 7.67 m; not adopted. "
+        "Session 28, the same penalty on the issue's 1500 encounters (seed 7): 27 -> 28 (849 new, none fixed; "
+        "1003, a young track's velocity flipping the side, passes at 0.39 m against 0.51), return p95 11.8 -> 12.3 s",
     )
     best_effort_mean_weight: float = Field(
         0.2, ge=0,
