@@ -139,7 +139,11 @@ class PredictiveConfig(_Strict):
         "5 m/s and 4 m, against half the search's cost at 0.1 s)",
     )
     uncertainty: Literal["sigma_points", "inflate"] = Field(
-        "inflate", description="velocity sigma-point paths, or one path shrunk by its position sigma"
+        "inflate",
+        description="velocity sigma-point paths, or one path shrunk by its position sigma. sigma_points (session 28, "
+        "the issue's 1500 encounters, seed 7, predictive, against inflate): envelope NMACs 27 -> 42 (17 new, 211 and "
+        "773 fixed), LoWC 659 -> 622, not back on the path at the end 26 -> 178 (return p95 never), dev p95 7.80 -> "
+        "9.57 m, 1.7x the time",
     )
     sigma_scale: float = Field(2.0, ge=0, description="separation is reduced by this many position sigmas")
     max_sigma_m: float = Field(
