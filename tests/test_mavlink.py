@@ -677,6 +677,20 @@ def _run(link: MavlinkLink, ap: _FakeAutopilot, seconds: float, feed=None, dt_s:
         link.poll()
 
 
+def _streaming(ap: _FakeAutopilot, boot_ms: int):
+    """A feed for _run: ATTITUDE every 50 ms step (its time_boot_ms from ``boot_ms`` on), a heartbeat every second;
+    and the boot stamp, in a one-element list the test may change (a reboot)."""
+    boot = [boot_ms]
+
+    def feed(k: int) -> None:
+        boot[0] += 50
+        ap.attitude(boot[0])
+        if k % 20 == 0:
+            ap.heartbeat()
+
+    return feed, boot
+
+
 def test_a_stream_that_never_comes_is_asked_for_again_ever_less_often():
     # a message the autopilot cannot send (here VFR_HUD never comes) must not flood the link with requests: the
     # first one again after 2 s, then after 4, 8, 16 and at most every 30 s; every round asks for all the streams
@@ -686,14 +700,7 @@ def test_a_stream_that_never_comes_is_asked_for_again_ever_less_often():
     assert ap.intervals == [] and link.stream_rerequests == 0
     link.request_streams()
     t0 = ap.t_ns
-    boot = [0]
-
-    def feed(k: int) -> None:
-        boot[0] += 50
-        ap.attitude(boot[0])
-        if k % 20 == 0:
-            ap.heartbeat()
-
+    feed, boot = _streaming(ap, 0)
     _run(link, ap, 150.0, feed)
     rounds = [(t - t0) * 1e-9 for t in ap.rounds()]
     assert rounds[0] == 0.0 and len(ap.intervals) == 2 * len(rounds)
@@ -707,14 +714,7 @@ def test_streams_are_asked_for_again_once_the_autopilot_is_heard_again_and_after
     ap = _FakeAutopilot()
     link = _fake_link(ap, streams_hz={"ATTITUDE": 20.0, "HEARTBEAT": 1.0})
     link.request_streams()
-    boot = [600_000]
-
-    def streaming(k: int) -> None:
-        boot[0] += 50
-        ap.attitude(boot[0])
-        if k % 20 == 0:
-            ap.heartbeat()
-
+    streaming, boot = _streaming(ap, 600_000)
     _run(link, ap, 10.0, streaming)
     assert link.stream_rerequests == 0 and len(ap.rounds()) == 1  # all arriving: asked once
     # the autopilot is gone (no heartbeat): nothing asked for however long the streams are silent ...
