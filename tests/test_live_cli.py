@@ -578,3 +578,65 @@ def test_the_mission_is_turned_by_the_heading_offset_found_usable_when_control_i
     assert str(app.supervisor.state) == "active" and app.guidance is not None
     end = app.guidance.mission.sample(1e6)[0] - app.nav_origin
     np.testing.assert_allclose(end, HeadingAlignment.rotate([10.0, 0.0, 0.0], -math.radians(30.0)), atol=1e-9)
+
+
+def _fake_app(mode: str = "GUIDED"):
+    """A LiveApp with a stand-in link (what it was asked to send is in ``sent``) and navigation, not opened."""
+    import types
+
+    from eval.live import LiveApp
+    from saa_guidance.supervisor import Supervisor
+    from saa_nav.states import Health
+
+    cfg = SaaConfig(live=LiveConfig(alignment={"mode": "none"}))
+    app = LiveApp(cfg)
+    now = 50_000_000_000
+    sent: list = []
+    pending: list = []
+
+    def send_velocity(v, yr):
+        sent.append(("velocity", np.asarray(v, dtype=float).tolist(), yr))
+        return types.SimpleNamespace(t_ns=now, to_json=dict)
+
+    def take_heartbeats():
+        out = tuple(pending)
+        pending.clear()
+        return out
+
+    app.link = types.SimpleNamespace(kind="ardupilot", mode=mode, armed=True, last_heartbeat_ns=now,
+                                     landed_state=None, lost=None, n_lost=0, take_heartbeats=take_heartbeats,
+                                     send_velocity=send_velocity,
+                                     request_mode=lambda m: sent.append(("mode", m)))
+    app.supervisor = Supervisor(cfg.live.supervisor)
+    app.lidar_last_ns = app.imu_last_ns = now
+    app.nav_latest = types.SimpleNamespace(t_ns=now, health=Health.OK, position_m=np.zeros(3),
+                                           v_world_mps=np.zeros(3), T_world_body=np.eye(4))
+    return app, now, sent, pending
+
+
+def test_a_session_ending_after_the_pilot_changed_mode_does_not_ask_for_the_hold_mode():
+    # before: a session that ended (its duration, stop(), an error, Ctrl-C) between the link's poll of the pilot's
+    # heartbeat and the supervisor's next step asked for LOITER: the pilot's RTL (or LAND, ALT_HOLD) was overridden
+    app, now, sent, pending = _fake_app()
+    app._control(now)
+    assert str(app.supervisor.state) == "active"
+    sent.clear()
+    app.link.mode = "RTL"  # the pilot's switch, polled; the supervisor has not stepped since
+    pending.append(("RTL", True))
+    app._hand_over("stopped")
+    assert [s for s in sent if s[0] == "mode"] == [] and app.report.mode_requests == []
+    assert app.report.events[-1][1] == ("session ended while commanding (stopped): the autopilot is in RTL now (the "
+                                        "pilot's or a ground station's mode): nothing sent; stopped commanding")
+    # a mode left and back between the last step and the end counts too
+    app, now, sent, pending = _fake_app()
+    app._control(now)
+    sent.clear()
+    pending.extend([("ALT_HOLD", True), ("GUIDED", True)])
+    app._hand_over("stopped")
+    assert sent == [] and "the autopilot is in ALT_HOLD now" in app.report.events[-1][1]
+    # still in GUIDED: zero velocity and LOITER, as before
+    app, now, sent, pending = _fake_app()
+    app._control(now)
+    sent.clear()
+    app._hand_over("stopped")
+    assert sent == [("velocity", [0.0, 0.0, 0.0], 0.0), ("mode", "LOITER")]
