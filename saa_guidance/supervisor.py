@@ -15,11 +15,11 @@ States::
                unhealthy while ACTIVE                                          ``hold_before_mode_s`` ask for the
                                                                                position-hold mode (PX4 AUTO.LOITER or
                                                                                POSCTL, ArduCopter LOITER or BRAKE)
-    STOPPED    terminal: the mode left OFFBOARD/GUIDED (a pilot, a ground   -> send nothing, ever again
-               station, or our own hold request), the link was lost (a tcp
-               link closed, also when reopened) or the heartbeat for > 2 s,
-               the vehicle disarmed, OFFBOARD/GUIDED was refused, or another
-               mode was chosen while OFFBOARD/GUIDED was being asked for
+    STOPPED    terminal: the mode left OFFBOARD/GUIDED (a pilot, a ground   -> send nothing, ever again (the
+               station, or our own hold request), the link was lost (a tcp     heartbeat lost while commanding:
+               link closed, also when reopened) or the heartbeat for > 2 s,    zero velocity for
+               the vehicle disarmed, OFFBOARD/GUIDED was refused, or another   ``link_loss_hold_s`` first, no mode
+               mode was chosen while OFFBOARD/GUIDED was being asked for       request)
 
 Pilot authority: once the vehicle has been in OFFBOARD/GUIDED, any mode other than those stops commanding at once
 and for good, also one shown only by a heartbeat between two steps (``SupervisorInputs.heartbeats_seen``: a switch
@@ -105,6 +105,11 @@ class SupervisorConfig(StrictConfig):
     startup_grace_s: float = Field(
         2.0, ge=0.0, description="sensors may be silent this long after start before engaging is refused"
     )
+    link_loss_hold_s: float = Field(
+        0.5, ge=0.0, description="commanding stopped because the autopilot's heartbeat was lost: zero-velocity "
+        "setpoints this long after (an autopilot that still hears the companion holds instead of flying the last "
+        "setpoint on until its own timeout, ArduCopter GUID_TIMEOUT 3 s; PX4 then leaves OFFBOARD after its "
+        "COM_OF_LOSS_T as before)")
 
     @model_validator(mode="after")
     def _check(self) -> SupervisorConfig:
@@ -220,6 +225,7 @@ class Supervisor:
         self._t_arm_req: int | None = None
         self._armed_seen = False  # armed while in OFFBOARD/GUIDED: a disarm after that ends commanding
         self._in_air_seen = False  # in the air while in OFFBOARD/GUIDED: a landing after that ends commanding
+        self._link_loss_hold_until: int | None = None  # heartbeat lost while commanding: hold until then
         self.history: list[tuple[int, str, str]] = []  # (t_ns, state, reason)
         self.first_hold_ns: int | None = None
         self.stopped_ns: int | None = None
@@ -281,6 +287,10 @@ class Supervisor:
             if x.link_lost is not None:
                 self._go(t, SupervisorState.STOPPED, f"autopilot link {x.link_lost}: stopped commanding", events)
             elif x.heartbeat_last_ns is None or t - x.heartbeat_last_ns > c.heartbeat_timeout_s * 1e9:
+                if self.state in (SupervisorState.ACTIVE, SupervisorState.FAILSAFE):
+                    # the autopilot may still hear us (a link lost one way): hold, rather than leave it flying the
+                    # last setpoint on until its own timeout
+                    self._link_loss_hold_until = t + int(c.link_loss_hold_s * 1e9)
                 age = math.inf if x.heartbeat_last_ns is None else (t - x.heartbeat_last_ns) / 1e9
                 self._go(t, SupervisorState.STOPPED, f"autopilot heartbeat lost ({age:.2f} s > "
                          f"{c.heartbeat_timeout_s:g} s): stopped commanding", events)
@@ -400,6 +410,9 @@ class Supervisor:
             self.state == SupervisorState.ENGAGING and (c.engage or kind == "px4")
         ):
             action, vel, yr, why = Action.HOLD, zero, 0.0, self.reason
+        elif (self.state == SupervisorState.STOPPED and self._link_loss_hold_until is not None
+              and t <= self._link_loss_hold_until):
+            action, vel, yr, why = Action.HOLD, zero, 0.0, self.reason + " (zero velocity for a while: link_loss_hold_s)"
         else:
             action, vel, yr, why = Action.NONE, zero, 0.0, self.reason
         if action == Action.HOLD and self.state == SupervisorState.FAILSAFE and self.first_hold_ns is None:

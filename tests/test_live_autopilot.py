@@ -262,11 +262,14 @@ def test_heartbeat_loss_stops_commanding_and_reports(rig):
     assert stops and "heartbeat lost" in stops[0][1]
     # 2 s after the last heartbeat, which left up to one 5 Hz period before the cut
     assert 1.75e9 <= stops[0][0] - t_cut <= 2.6e9
-    assert _holds_after(rep, stops[0][0]) == []
+    # zero velocity for link_loss_hold_s (0.5 s) from the stop (an autopilot that still hears the companion holds
+    # rather than fly the last setpoint on for GUID_TIMEOUT), then nothing
+    held = _holds_after(rep, stops[0][0] - 1)
+    assert held and max(held) - stops[0][0] <= 0.55e9
     assert any("heartbeat lost" in e for _, e in rep.events)
-    # ArduCopter then holds the last velocity for GUID_TIMEOUT (3 s) and stops by itself, still in GUIDED
+    # ArduCopter then stops by itself GUID_TIMEOUT (3 s) after that zero velocity, still in GUIDED
     rig.sim.set_link(True)
-    rig.app.pump(max(0.5, 3.3 - (rig.app.clock_ns() - stops[0][0]) * 1e-9))
+    rig.app.pump(max(0.5, 3.3 - (rig.app.clock_ns() - max(held)) * 1e-9))
     q = rig.sim.query()
     assert q["mode"] == "GUIDED" and not q["following"]
     rig.restore()

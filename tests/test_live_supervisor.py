@@ -159,13 +159,30 @@ def test_heartbeat_lost_stops_commanding_and_reports():
     w.sensors_on["hb"] = False
     t_lost = w.t
     ds = w.run(sup, 3.0)
-    sent = [d for d in ds if d.action != Action.NONE]
-    assert sent and max(d.t_ns for d in sent) - t_lost <= 2.0e9
     stop = [d for d in ds if d.state == SupervisorState.STOPPED][0]
     assert 2.0e9 < stop.t_ns - t_lost <= 2.0e9 + 50 * MS
     assert "heartbeat lost" in stop.reason and any("heartbeat lost" in e for e in stop.events)
+    # before: nothing was sent from the stop on, and an autopilot that still heard the companion (a link lost one
+    # way) flew the last guidance setpoint on until its own timeout (ArduCopter GUID_TIMEOUT: 3 s). Now zero
+    # velocity for link_loss_hold_s, never a mode request
+    assert all(d.action == Action.COMMAND for d in ds if d.t_ns < stop.t_ns)
+    after = [d for d in ds if d.t_ns >= stop.t_ns]
+    held = [d for d in after if d.action == Action.HOLD]
+    assert held and held[0] is stop and np.all(stop.velocity_enu_mps == 0.0) and stop.yaw_rate_radps == 0.0
+    assert held[-1].t_ns - stop.t_ns == pytest.approx(0.5e9, abs=50 * MS)
+    assert all(d.action == Action.NONE for d in after if d.t_ns > stop.t_ns + 0.5e9)
+    assert not any(d.request_mode for d in after)
     w.sensors_on["hb"] = True  # the link comes back: still not commanding
     assert all(d.action == Action.NONE for d in w.run(sup, 2.0))
+    # a heartbeat lost while not commanding (asking for GUIDED) stops with nothing more sent
+    w = World()
+    w.grant_modes = False
+    sup = Supervisor()
+    w.run(sup, 0.2)
+    w.sensors_on["hb"] = False
+    ds = w.run(sup, 3.0)
+    assert sup.state == SupervisorState.STOPPED
+    assert all(d.action == Action.NONE for d in ds if d.state == SupervisorState.STOPPED)
 
 
 def test_a_lost_link_stops_commanding_even_when_back_within_the_heartbeat_timeout():
