@@ -6,7 +6,9 @@ The link (pymavlink; serial, UDP or TCP):
 - waits for the autopilot's heartbeat and pins its system and component ids (pymavlink's ``wait_heartbeat`` leaves
   ``target_component`` 0, so it is set from the heartbeat's source); traffic from any other system id is ignored
   and counted;
-- tells PX4 from ArduPilot by the heartbeat's ``autopilot`` field and decodes its mode and armed state;
+- tells PX4 from ArduPilot by the heartbeat's ``autopilot`` field and decodes its mode and armed state (an ArduPilot
+  heartbeat whose ``type`` is not a copter's, an ArduPlane or an AntennaTracker with mode numbers of its own, is never
+  pinned);
 - asks for its telemetry with ``MAV_CMD_SET_MESSAGE_INTERVAL`` (ArduCopter streams nothing to a new link before),
   and asks again when a stream asked for goes silent while the heartbeats go on, or the autopilot's boot clock steps
   back: a rebooted ArduPilot has forgotten the intervals and streams nothing again (:meth:`MavlinkLink.tick`);
@@ -40,6 +42,7 @@ from hw.errors import ConfigError, ReaderError, SaaError
 from hw.recording import SkipCounter, with_next
 
 __all__ = [
+    "ARDUCOPTER_MAV_TYPES",
     "ARDUCOPTER_MODES",
     "COMPANION_COMPONENT_ID",
     "PX4_MODES",
@@ -96,6 +99,11 @@ ARDUCOPTER_MODES = {
     "SYSTEMID": 25, "AUTOROTATE": 26, "AUTO_RTL": 27, "TURTLE": 28,
 }
 _ARDUCOPTER_BY_NUMBER = {v: k for k, v in ARDUCOPTER_MODES.items()}
+# The MAV_TYPEs an ArduCopter reports (its frame class; pymavlink's AP_MAV_TYPE_MODE_MAP, and GENERIC for a frame it
+# does not name). ArduPilot's mode numbers are per vehicle: ArduPlane's 4 is ACRO, Rover's 4 HOLD, AntennaTracker's 4
+# its GUIDED, so an ArduPilot heartbeat of any other type is not decoded with ArduCopter's table, nor pinned.
+ARDUCOPTER_MAV_TYPES = frozenset({0, 2, 3, 4, 13, 14, 15, 29, 35})  # GENERIC, QUAD, COAX, HELI, HEXA, OCTO, TRI,
+# DODECA, DECA
 # PX4 (main mode, sub mode) as in px4_custom_mode.h; the heartbeat's custom_mode carries main in bits 16-23 and sub in
 # bits 24-31.
 PX4_MODES = {
@@ -414,6 +422,10 @@ class TelemetryDecoder:
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
         if mtype == "HEARTBEAT" and not self.pinned:
             kind = autopilot_kind(msg)
+            if kind == "ardupilot" and msg.type not in ARDUCOPTER_MAV_TYPES:
+                # an ArduPlane, Rover, AntennaTracker ... (its own mode numbers): never taken for the copter
+                self.ignored[(src_sys, f"HEARTBEAT of an ArduPilot that is not a copter (MAV_TYPE {msg.type})")] += 1
+                return None
             if kind is not None and msg.type not in (MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER):
                 if (self.sysid is None or self.sysid == src_sys) and (self.compid is None or self.compid == src_comp):
                     self.sysid, self.compid, self.kind = src_sys, src_comp, kind
@@ -1043,9 +1055,11 @@ class MavlinkLink:
                 return self.heartbeat
             sleep(0.01)
         seen = sorted({k[0] for k in self.decoder.ignored})
+        not_copter = sorted({k[1] for k in self.decoder.ignored if "not a copter" in str(k[1])})
         raise MavlinkError(
             f"no autopilot heartbeat on {self.config.url} within {timeout_s:g} s"
             + (f" (traffic seen from system ids {seen})" if seen else " (no traffic at all)")
+            + (f"; ignored: {', '.join(not_copter)}: live mode flies ArduCopter or PX4" if not_copter else "")
         )
 
     # ----------------------------------------------------------------------- send

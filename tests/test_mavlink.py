@@ -26,6 +26,7 @@ from hw.mavlink import (
     MavlinkConfig,
     MavlinkError,
     MavlinkLink,
+    TelemetryDecoder,
     TlogReader,
     decode_mode,
     load_signing_key,
@@ -826,3 +827,45 @@ def test_px4_reboot_is_seen_in_its_boot_clock(port):
         assert _until(link, lambda: link.landed_state == "in_air")
         _pump(link, 2.5)
         assert link.stream_rerequests == 1
+
+
+def test_an_ardupilot_that_is_not_a_copter_is_never_pinned_nor_decoded_with_arducopters_modes(port):
+    # before: the first ArduPilot heartbeat was pinned whatever its vehicle type, and decoded with ArduCopter's mode
+    # numbers: an AntennaTracker on the telemetry network (its GUIDED is 4) or an ArduPlane in ACRO (4) showed as
+    # "GUIDED", so the supervisor took command of it, and a request for GUIDED (4) asked a plane for ACRO
+    from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+    ml = mavutil.mavlink
+
+    def hb(sysid: int, mav_type: int, autopilot: int = ml.MAV_AUTOPILOT_ARDUPILOTMEGA, custom: int = 4):
+        msg = mav2.MAVLink_heartbeat_message(mav_type, autopilot, 89 | 128, custom, 4, 3)
+        msg.pack(mav2.MAVLink(None, srcSystem=sysid, srcComponent=1))
+        return msg
+
+    dec = TelemetryDecoder()
+    assert dec.decode(hb(2, ml.MAV_TYPE_ANTENNA_TRACKER), 1) is None and not dec.pinned
+    assert dec.decode(hb(3, ml.MAV_TYPE_FIXED_WING), 2) is None and not dec.pinned
+    assert dec.decode(hb(4, ml.MAV_TYPE_VTOL_TILTROTOR), 3) is None and not dec.pinned
+    assert dec.ignored[(3, "HEARTBEAT of an ArduPilot that is not a copter (MAV_TYPE 1)")] == 1
+    rec = dec.decode(hb(1, ml.MAV_TYPE_HEXAROTOR, custom=5), 4)
+    assert dec.pinned and (rec.sysid, rec.kind, rec.mode) == (1, "ardupilot", "LOITER")
+    # configured ids do not make a plane a copter
+    dec = TelemetryDecoder(3, 1)
+    assert dec.decode(hb(3, ml.MAV_TYPE_FIXED_WING), 1) is None and not dec.pinned
+    # every copter frame ArduCopter reports, and PX4 (one mode numbering for every vehicle type), as before
+    for t in (ml.MAV_TYPE_QUADROTOR, ml.MAV_TYPE_OCTOROTOR, ml.MAV_TYPE_HELICOPTER, ml.MAV_TYPE_TRICOPTER,
+              ml.MAV_TYPE_COAXIAL, ml.MAV_TYPE_DODECAROTOR, ml.MAV_TYPE_DECAROTOR, ml.MAV_TYPE_GENERIC):
+        dec = TelemetryDecoder()
+        assert dec.decode(hb(1, t), 1).mode == "GUIDED" and dec.pinned
+    dec = TelemetryDecoder()
+    assert dec.decode(hb(1, ml.MAV_TYPE_VTOL_TILTROTOR, ml.MAV_AUTOPILOT_PX4, 6 << 16), 1).mode == "OFFBOARD"
+    # on the link: the wait names what it ignored
+    with MavlinkLink(MavlinkConfig(url=f"udpin:127.0.0.1:{port}")) as link:
+        plane = AutopilotSim("arducopter", port, vehicle_type=ml.MAV_TYPE_FIXED_WING).start()
+        try:
+            with pytest.raises(MavlinkError, match=r"ignored: HEARTBEAT of an ArduPilot that is not a copter "
+                                                   r"\(MAV_TYPE 1\): live mode flies ArduCopter or PX4"):
+                link.wait_autopilot(1.5)
+        finally:
+            plane.stop()
+        assert link.target is None and link.n_setpoints == 0
