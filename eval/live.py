@@ -1218,9 +1218,10 @@ class LiveApp:
 
         offset_now = self.alignment.offset(now)[0]
         if (self.guidance is None and self.supervisor.state == SupervisorState.ACTIVE and self.nav_latest is not None
-                and offset_now is not None):
+                and offset_now is not None and getattr(self.supervisor, "ground", None) is None):
             # The mission starts where and when the companion has control. (It was made from the session's first
-            # navigation state: on the ground for a session started before take-off, its clock running meanwhile.)
+            # navigation state: on the ground for a session started before take-off, its clock running meanwhile.
+            # In OFFBOARD/GUIDED on the ground the supervisor holds until the vehicle is in the air: it starts then.)
             self.nav_origin = np.array(self.nav_latest.position_m, dtype=float)
             self._make_mission(self.nav_origin, offset_now)
             self._event(now, "mission started at the position where the companion took control: "

@@ -32,8 +32,9 @@ shows it armed, and stops when it has not within ``arm_timeout_s``; a disarm aft
 
 Take-off is the pilot's: while the autopilot reports the vehicle on the ground, taking off or landing
 (EXTENDED_SYS_STATE), the supervisor does not ask for OFFBOARD/GUIDED (ArduCopter ignores GUIDED velocity setpoints
-on the ground anyway). The one exception is PX4 with ``allow_arm``, which may fly its mission from the ground in
-OFFBOARD. A vehicle that lands after having been in the air under command stops commanding for good. An autopilot
+on the ground anyway). A vehicle already in OFFBOARD/GUIDED on the ground (the pilot's switch) is held at zero
+velocity, and one taking off (the autopilot's own take-off) is sent nothing, until it is in the air. The one
+exception is PX4 with ``allow_arm``, which may fly its mission from the ground in OFFBOARD. A vehicle that lands after having been in the air under command stops commanding for good. An autopilot
 that does not report a landed state is engaged as before.
 """
 
@@ -225,6 +226,7 @@ class Supervisor:
         self._t_arm_req: int | None = None
         self._armed_seen = False  # armed while in OFFBOARD/GUIDED: a disarm after that ends commanding
         self._in_air_seen = False  # in the air while in OFFBOARD/GUIDED: a landing after that ends commanding
+        self.ground: str | None = None  # ACTIVE, but the guidance setpoint kept from the vehicle on the ground
         self._link_loss_hold_until: int | None = None  # heartbeat lost while commanding: hold until then
         self.history: list[tuple[int, str, str]] = []  # (t_ns, state, reason)
         self.first_hold_ns: int | None = None
@@ -239,6 +241,16 @@ class Supervisor:
         self.state, self.reason = state, reason
         if state == SupervisorState.STOPPED and self.stopped_ns is None:
             self.stopped_ns = t
+
+    def on_the_ground(self, x: SupervisorInputs) -> str | None:
+        """``x.landed_state`` when it keeps the guidance setpoint from the vehicle ("on_ground" or "takeoff") while
+        it has not yet been in the air in OFFBOARD/GUIDED: take-off is the pilot's (the exception, as for engaging:
+        PX4 with ``allow_arm`` from the ground); None otherwise."""
+        if self._in_air_seen or x.landed_state not in ("on_ground", "takeoff"):
+            return None
+        if self.cfg.allow_arm and x.autopilot_kind == "px4" and x.landed_state == "on_ground":
+            return None
+        return x.landed_state
 
     def _sensor_fault(self, x: SupervisorInputs) -> str:
         t, c = x.t_ns, self.cfg
@@ -398,9 +410,19 @@ class Supervisor:
             events.append(f"requesting mode {request_mode}")
 
         zero = np.zeros(3)
+        ground = self.ground = self.on_the_ground(x) if self.state == SupervisorState.ACTIVE else None
         if self.state == SupervisorState.ACTIVE:
             if x.armed is not True:  # never a velocity to a vehicle that is not armed (allow_arm: until it is)
                 action, vel, yr, why = Action.HOLD, zero, 0.0, "vehicle not armed: hold"
+            elif ground == "takeoff":
+                # the autopilot's own take-off (a ground station's in GUIDED): a setpoint would end it where it is
+                action, vel, yr, why = Action.NONE, zero, 0.0, ("vehicle taking off: nothing sent until it is in "
+                                                                "the air (take-off is the pilot's)")
+            elif ground == "on_ground":
+                # in OFFBOARD/GUIDED on the ground (the pilot's switch, or so at start): PX4 would take off on the
+                # guidance setpoint; zero velocity keeps its OFFBOARD stream
+                action, vel, yr, why = Action.HOLD, zero, 0.0, ("vehicle on the ground: hold until it is in the air "
+                                                                "(take-off is the pilot's)")
             elif x.setpoint_enu_mps is None:
                 action, vel, yr, why = Action.HOLD, zero, 0.0, "no guidance setpoint: hold"
             else:

@@ -640,3 +640,26 @@ def test_a_session_ending_after_the_pilot_changed_mode_does_not_ask_for_the_hold
     sent.clear()
     app._hand_over("stopped")
     assert sent == [("velocity", [0.0, 0.0, 0.0], 0.0), ("mode", "LOITER")]
+
+
+def test_in_guided_on_the_ground_the_mission_starts_once_the_vehicle_is_in_the_air():
+    # the supervisor holds a vehicle in OFFBOARD/GUIDED on the ground (take-off is the pilot's): the mission (station
+    # keeping here) must start where the vehicle is once in the air, not at the spot it took off from
+    app, now, sent, _ = _fake_app()
+    app.link.landed_state = "on_ground"
+
+    def step(k: int) -> None:
+        t = now + k * 50_000_000
+        app.lidar_last_ns = app.imu_last_ns = app.link.last_heartbeat_ns = app.nav_latest.t_ns = t
+        app._control(t)
+
+    for k in range(3):
+        step(k)
+    assert str(app.supervisor.state) == "active" and app.guidance is None
+    assert sent and all(s == ("velocity", [0.0, 0.0, 0.0], 0.0) for s in sent)
+    app.link.landed_state = "in_air"
+    app.nav_latest.position_m = np.array([0.0, 0.0, 10.0])  # taken off (by a ground station's take-off)
+    for k in range(3, 5):
+        step(k)
+    assert str(app.supervisor.state) == "active" and app.guidance is not None
+    np.testing.assert_array_equal(app.nav_origin, [0.0, 0.0, 10.0])

@@ -458,3 +458,40 @@ def test_supervisor_inputs_refuse_a_setpoint_it_must_not_send_and_stamps_or_flag
     with pytest.raises(RecordError, match="SupervisorInputs.armed: expected a bool or None, got int"):
         replace(ok, armed=1)
     assert replace(ok, setpoint_enu_mps=None, armed=None, heartbeat_last_ns=None).setpoint_enu_mps is None
+
+
+@pytest.mark.parametrize("kind", ["ardupilot", "px4"])
+def test_a_vehicle_switched_to_offboard_or_guided_on_the_ground_is_held_until_it_is_in_the_air(kind):
+    # before: the pilot's OFFBOARD/GUIDED switch on the ground (or a start with the vehicle so) passed the guidance
+    # setpoint through at once: PX4 took off on the mission's velocity without allow_arm, and an ArduCopter taking off
+    # in GUIDED (a ground station's take-off) had its take-off replaced by the setpoint at whatever height it had
+    mode = "GUIDED" if kind == "ardupilot" else "OFFBOARD"
+    w = World(kind, "LOITER" if kind == "ardupilot" else "POSCTL")
+    w.landed = "on_ground"
+    sup = Supervisor(SupervisorConfig(engage=False))
+    w.run(sup, 1.0)
+    w.mode = mode  # the pilot's switch, on the ground
+    ds = w.run(sup, 2.0)
+    assert sup.state == SupervisorState.ACTIVE and all(d.action == Action.HOLD for d in ds)
+    assert all(not d.velocity_enu_mps.any() and d.yaw_rate_radps == 0.0 for d in ds)
+    assert sup.ground == "on_ground" and ds[-1].reason == ("vehicle on the ground: hold until it is in the air "
+                                                           "(take-off is the pilot's)")
+    w.landed = "takeoff"  # the autopilot's own take-off: not interrupted
+    ds = w.run(sup, 1.0)
+    assert all(d.action == Action.NONE for d in ds) and ds[-1].reason.startswith("vehicle taking off: nothing sent")
+    w.landed = "in_air"
+    d = w.run(sup, 0.1)[-1]
+    assert d.action == Action.COMMAND and sup.ground is None
+    np.testing.assert_array_equal(d.velocity_enu_mps, V)
+    # the same when the vehicle is in OFFBOARD/GUIDED on the ground at start (a companion restarted)
+    w = World(kind, mode)
+    w.landed = "on_ground"
+    sup = Supervisor()
+    ds = w.run(sup, 1.0)
+    assert sup.state == SupervisorState.ACTIVE and all(d.action in (Action.HOLD, Action.NONE) for d in ds)
+    assert not any(d.velocity_enu_mps.any() for d in ds)
+    # PX4 with allow_arm may fly its mission from the ground, as before
+    w = World("px4", "OFFBOARD")
+    w.landed = "on_ground"
+    sup = Supervisor(SupervisorConfig(allow_arm=True))
+    assert w.run(sup, 0.5)[-1].action == Action.COMMAND and sup.ground is None
