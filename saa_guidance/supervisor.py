@@ -25,7 +25,8 @@ Pilot authority: once the vehicle has been in OFFBOARD/GUIDED, any mode other th
 and for good, also one shown only by a heartbeat between two steps (``SupervisorInputs.heartbeats_seen``: a switch
 flicked to LOITER and back, a disarm and re-arm): the supervisor never asks for OFFBOARD/GUIDED again by itself (a
 new session is a restart). A mode change by anyone else after it first asked for OFFBOARD/GUIDED (and before that
-showed) stops it too: its next request would take the vehicle from whoever chose that mode. It never asks to arm
+showed) stops it too: its next request would take the vehicle from whoever chose that mode; so does OFFBOARD/GUIDED
+showing after such a mode between two steps (the request reached the autopilot after the pilot's switch). It never asks to arm
 unless ``allow_arm`` is set, and never for OFFBOARD/GUIDED on a disarmed vehicle without it. A vehicle that is not
 armed is only ever sent zero velocity; with ``allow_arm`` the supervisor asks once to arm, holds until the heartbeat
 shows it armed, and stops when it has not within ``arm_timeout_s``; a disarm after that stops it.
@@ -347,7 +348,16 @@ class Supervisor:
                 self._go(t, SupervisorState.ENGAGING, "asking for OFFBOARD", events)
 
         if self.state == SupervisorState.ENGAGING:
-            if in_command:
+            # A mode someone else chose after our request and before OFFBOARD/GUIDED showed (between two steps): our
+            # request reached the autopilot after the pilot's switch and took the vehicle from them
+            overridden = None if not (c.engage and in_command and self._t_engage_req is not None) else next(
+                (m for m, _ in x.heartbeats_seen if m not in COMMAND_MODES[kind] and m != self._mode_at_engage_req),
+                None)
+            if overridden is not None:
+                self._go(t, SupervisorState.STOPPED, f"mode changed to {overridden} by the pilot or a ground station "
+                         f"while asking for {ENGAGE_MODE[kind]} ({x.autopilot_mode} showed after it): stopped, not "
+                         "commanding", events)
+            elif in_command:
                 self._was_in_command = True
                 self._go(t, SupervisorState.ACTIVE, f"autopilot in {x.autopilot_mode}", events)
             elif c.engage:

@@ -495,3 +495,33 @@ def test_a_vehicle_switched_to_offboard_or_guided_on_the_ground_is_held_until_it
     w.landed = "on_ground"
     sup = Supervisor(SupervisorConfig(allow_arm=True))
     assert w.run(sup, 0.5)[-1].action == Action.COMMAND and sup.ground is None
+
+
+def test_guided_granted_after_the_pilots_own_switch_is_not_taken():
+    # before: GUIDED asked for, the pilot switched to ALT_HOLD, and our request reached the autopilot after that
+    # switch: the heartbeats between two steps showed ALT_HOLD then GUIDED, and the supervisor took command
+    w = World()
+    w.grant_modes = False
+    sup = Supervisor()
+    w.run(sup, 0.2)
+    assert [m for _, m in w.requests] == ["GUIDED"] and sup.state == SupervisorState.ENGAGING
+    w.mode = "GUIDED"
+    d = sup.step(replace(w.inputs(), t_ns=w.t + 50 * MS, heartbeats_seen=(("ALT_HOLD", True), ("GUIDED", True))))
+    assert sup.state == SupervisorState.STOPPED and d.action == Action.NONE and d.request_mode is None
+    assert sup.reason == ("mode changed to ALT_HOLD by the pilot or a ground station while asking for GUIDED (GUIDED "
+                          "showed after it): stopped, not commanding")
+    # GUIDED showing after heartbeats of the mode it was asked from is ours, as before
+    w = World()
+    w.grant_modes = False
+    sup = Supervisor()
+    w.run(sup, 0.2)
+    w.mode = "GUIDED"
+    d = sup.step(replace(w.inputs(), t_ns=w.t + 50 * MS, heartbeats_seen=(("LOITER", True), ("GUIDED", True))))
+    assert sup.state == SupervisorState.ACTIVE
+    # and a pilot's own GUIDED while the supervisor waits to ask (nothing asked yet) is handed over
+    w = World(armed=False)
+    sup = Supervisor()
+    w.run(sup, 0.5)
+    w.mode, w.armed = "GUIDED", True
+    sup.step(replace(w.inputs(), t_ns=w.t + 50 * MS, heartbeats_seen=(("ALT_HOLD", True), ("GUIDED", True))))
+    assert sup.state == SupervisorState.ACTIVE
