@@ -249,8 +249,8 @@ class Supervisor:
         PX4 with ``allow_arm`` from the ground); None otherwise."""
         if self._in_air_seen or x.landed_state not in ("on_ground", "takeoff"):
             return None
-        if self.cfg.allow_arm and x.autopilot_kind == "px4" and x.landed_state == "on_ground":
-            return None
+        if self.cfg.allow_arm and x.autopilot_kind == "px4":
+            return None  # its own lift-off in OFFBOARD too: silence there would drop OFFBOARD mid-climb
         return x.landed_state
 
     def _sensor_fault(self, x: SupervisorInputs) -> str:

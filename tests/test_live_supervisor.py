@@ -495,6 +495,8 @@ def test_a_vehicle_switched_to_offboard_or_guided_on_the_ground_is_held_until_it
     w.landed = "on_ground"
     sup = Supervisor(SupervisorConfig(allow_arm=True))
     assert w.run(sup, 0.5)[-1].action == Action.COMMAND and sup.ground is None
+    w.landed = "takeoff"  # ... and through its lift-off: nothing sent there would drop OFFBOARD mid-climb
+    assert all(d.action == Action.COMMAND for d in w.run(sup, 0.5)) and sup.ground is None
 
 
 def test_guided_granted_after_the_pilots_own_switch_is_not_taken():
