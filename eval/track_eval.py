@@ -112,14 +112,21 @@ def _open_text(path: Path, what: str):
     return io.StringIO(text, newline="")
 
 
+_INT64_MIN, _INT64_MAX = int(np.iinfo(np.int64).min), int(np.iinfo(np.int64).max)
+
+
+def _shown(text: str) -> str:
+    """A field as quoted in an error: whole up to 40 characters, else its start and length (a zeroed region)."""
+    return repr(text) if len(text) <= 40 else f"{text[:40]!r}... ({len(text)} characters)"
+
+
 def _track_number(text: str, conv, path: Path, line_no: int, col: str, what_file: str = "track file"):
     """One field of a track (or detections) row as ``conv`` (int or float); a bad field names the file, line and
     column."""
     try:
         return conv(text)
     except ValueError:
-        shown = repr(text) if len(text) <= 40 else f"{text[:40]!r}... ({len(text)} characters)"  # a zeroed region
-        what = "empty" if not text.strip() else f"{shown} is not {'an integer' if conv is int else 'a number'}"
+        what = "empty" if not text.strip() else f"{_shown(text)} is not {'an integer' if conv is int else 'a number'}"
         raise TrackFileError(f"{what_file} {path}, line {line_no}, column {col}: {what}") from None
 
 
@@ -167,6 +174,9 @@ def read_track_csv(path: Path, skipped: SkipCounter | None = None) -> tuple[np.n
                 raise TrackFileError(
                     f"track file {path}, line {line_no}, column nsecs: {nsecs} is outside 0..999999999"
                 )
+            if not _INT64_MIN <= secs * 1_000_000_000 + nsecs <= _INT64_MAX:  # numpy would raise OverflowError
+                raise TrackFileError(f"track file {path}, line {line_no}, column secs: {_shown(vals[0])} is beyond "
+                                     "the int64 nanosecond clock (|secs| < 9.2e9)")
             xyz = [_track_number(v, float, path, line_no, c) for v, c in zip(vals[2:], REQUIRED_COLUMNS[2:], strict=True)]
             if not all(math.isfinite(v) for v in xyz):
                 raise TrackFileError(f"track file {path}, line {line_no}: NaN/inf position")
@@ -227,6 +237,9 @@ def read_detections_csv(path: Path) -> dict[int, list[Detection]]:
                 return _track_number(row[c], conv, path, line_no, c, "detections file")
 
             t = num("t_ns", int)
+            if not _INT64_MIN <= t <= _INT64_MAX:
+                raise TrackFileError(f"detections file {path}, line {line_no}, column t_ns: {_shown(row['t_ns'])} "
+                                     "does not fit int64 nanoseconds")
             p = np.array([num(c) for c in ("x", "y", "z")])
             if has_cov:
                 xx, xy, xz, yy, yz, zz = (num(c) for c in cov_cols)

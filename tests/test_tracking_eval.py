@@ -186,6 +186,22 @@ def test_bad_fields_name_the_line_and_column(tmp_path):
             te.read_track_csv(p)
 
 
+def test_stamps_beyond_the_int64_clock_name_the_line_and_column(tmp_path):
+    # before: an OverflowError traceback from np.array(stamps, dtype=np.int64) (track), and a t_ns of 1e20 taken as
+    # a detection outside the track's span (detections)
+    t = np.arange(0, 1, 0.01)
+    for secs in ("99999999999999999999", "-9300000000"):
+        p = _edit_row(_write_track(tmp_path / "b.csv", t + 100.0, _figure_eight(t)), 10, "secs", secs)
+        with pytest.raises(te.TrackFileError, match=rf"b.csv, line 12, column secs: '{secs}' is beyond the int64 "
+                                                    r"nanosecond clock \(\|secs\| < 9.2e9\)$"):
+            te.read_track_csv(p)
+    p = tmp_path / "d.csv"
+    p.write_text("t_ns,x,y,z\n100,1,2,3\n99999999999999999999,1,2,3\n")
+    with pytest.raises(te.TrackFileError, match=r"d.csv, line 3, column t_ns: '99999999999999999999' does not fit "
+                                                r"int64 nanoseconds$"):
+        te.read_detections_csv(p)
+
+
 def test_a_row_of_more_fields_than_the_header_names_the_line(tmp_path):
     # before: only a row of fewer fields was refused; one of more was read from its first fields, so two rows run
     # together where a line break was lost gave one sample (its z with the next row's first field glued on) and
