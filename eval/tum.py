@@ -38,7 +38,8 @@ def _stamp_ns(text: str) -> int:
         raise ValueError(f"timestamp {text!r} is not a number") from None
     if not d.is_finite():
         raise ValueError(f"timestamp {text!r} is not finite")
-    ns = int((d * 1_000_000_000).to_integral_value(rounding=decimal.ROUND_HALF_EVEN))
+    # a stamp beyond a few dozen digits cannot be in range: judged before Decimal's context overflows on it (1e999999)
+    ns = int((d * 1_000_000_000).to_integral_value(rounding=decimal.ROUND_HALF_EVEN)) if d.adjusted() < 30 else 2**63
     if not -(2**63) <= ns < 2**63:
         raise ValueError(f"timestamp {text!r} is out of the int64 nanosecond range")
     return ns

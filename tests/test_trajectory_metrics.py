@@ -147,7 +147,9 @@ def test_tum_stamps_in_exponent_form_or_negative_are_read_exactly(tmp_path):
     assert (tmp_path / "n.tum").read_text().split()[::8] == ["-1.500000000", "-0.500000000", "-0.000000001",
                                                             "0.000000000", "0.000000007"]
     assert np.array_equal(read_tum(tmp_path / "n.tum").t_ns, est.t_ns)
-    for bad, why in (("1e400", "is out of the int64 nanosecond range"), ("nan", "is not finite"),
+    # before: a decimal.Overflow traceback for 1e999999 (beyond Decimal's exponent limit once times 1e9)
+    for bad, why in (("1e400", "is out of the int64 nanosecond range"), ("1e999999", "is out of the int64 nanosecond "
+                     "range"), ("-1e999999", "is out of the int64 nanosecond range"), ("nan", "is not finite"),
                      ("1,5", "is not a number")):
         f.write_text(f"{bad} 0 0 0 0 0 0 1\n")
         with pytest.raises(ReaderError, match=f"np.tum:1: timestamp '{bad}' {why}$"):
