@@ -16,6 +16,13 @@ calib_app = typer.Typer(help="Sensor calibration (camera intrinsics from chessbo
 THESIS_CONSISTENT_RANGE_M = {"phantom4": 6.5, "mavic": 4.2, "tello": None}
 
 
+def _far_text(cloud) -> str:
+    """", N beyond 10000 m dropped" for a PCD cloud that had points too far to be returns, else nothing."""
+    from hw.camera_files import PCD_MAX_POINT_RANGE_M
+
+    return f", {cloud.n_far} beyond {PCD_MAX_POINT_RANGE_M:g} m dropped" if cloud.n_far else ""
+
+
 def _parse_size(text: str | None) -> tuple[int, int] | None:
     from hw.errors import ConfigError
 
@@ -208,7 +215,8 @@ def project_lidar(
     con = Console()
     cloud = read_pcd(pcd)
     if cloud.points_xyz.shape[0] == 0:
-        raise ReaderError(f"{pcd}: no finite point to project ({cloud.n_dropped} non-finite point(s) dropped)")
+        raise ReaderError(f"{pcd}: no finite point to project ({cloud.n_dropped} non-finite point(s) dropped"
+                          f"{_far_text(cloud)})")
     img = read_image(image)
     try:
         intr = CameraIntrinsics(**read_intrinsics_fields(intrinsics, size))
@@ -242,7 +250,8 @@ def project_lidar(
             perturbed[f"{name} {deg:+g} deg"] = edge_alignment(
                 img, project_pinhole(transform_points(_rot_cam(axis, deg) @ T, cloud.points_xyz), intr, cfg.fusion)
             )
-    con.print(f"{cloud.points_xyz.shape[0]} points ({cloud.n_dropped} non-finite dropped); pinhole: {proj.n_valid} in"
+    con.print(f"{cloud.points_xyz.shape[0]} points ({cloud.n_dropped} non-finite dropped{_far_text(cloud)}); "
+              f"pinhole: {proj.n_valid} in"
               f" the {intr.width_px}x{intr.height_px} image, spherical: {sph.n_valid}")
     if central.any():
         con.print(f"models agree within 5 deg of the axis: median {np.median(diff[central]):.2f} px,"

@@ -95,11 +95,17 @@ def write_image(path, image: np.ndarray) -> Path:
 @dataclass(frozen=True, slots=True)
 class PcdCloud:
     """A point cloud read from a PCD file: ``points_xyz`` (N, 3) float64 m (finite), ``intensity`` (N,) or None,
-    ``n_dropped`` non-finite points removed."""
+    ``n_dropped`` non-finite points removed, ``n_far`` points farther than ``PCD_MAX_POINT_RANGE_M`` removed."""
 
     points_xyz: np.ndarray
     intensity: np.ndarray | None
     n_dropped: int
+    n_far: int = 0
+
+
+# A point farther than this is damage, not a return (the longest-range LIDARs reach a few km): a float whose exponent
+# was hit reads 1e37 m, and an ascii 1e308 overflowed the projection's squares into RuntimeWarnings and inf.
+PCD_MAX_POINT_RANGE_M = 10_000.0
 
 
 _PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "<i1", ("I", 2): "<i2", ("I", 4): "<i4", ("I", 8): "<i8",
@@ -108,7 +114,8 @@ _PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "<i1", ("I", 2): "<i2"
 
 def read_pcd(path) -> PcdCloud:
     """Read a PCD v0.7 file (DATA ascii or binary; binary_compressed is not supported) with fields x y z and
-    optionally intensity. Non-finite points are dropped and counted."""
+    optionally intensity. Non-finite points, and points farther than ``PCD_MAX_POINT_RANGE_M``, are dropped and
+    counted."""
     p = _exists(path)
     raw = p.read_bytes()
     header: dict[str, list[str]] = {}
@@ -183,9 +190,12 @@ def read_pcd(path) -> PcdCloud:
     except (ValueError, KeyError) as err:
         raise ReaderError(f"{p}: malformed PCD data: {err}") from err
     xyz = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)
-    ok = np.isfinite(xyz).all(axis=1)
+    finite = np.isfinite(xyz).all(axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):  # a 1e308 squares to inf: judged here
+        ok = finite & (np.einsum("ij,ij->i", xyz, xyz) <= PCD_MAX_POINT_RANGE_M**2)
     inten = cols.get("intensity")
-    return PcdCloud(xyz[ok], None if inten is None else inten[ok].astype(np.float32), int(n - ok.sum()))
+    return PcdCloud(xyz[ok], None if inten is None else inten[ok].astype(np.float32), int(n - finite.sum()),
+                    int(finite.sum() - ok.sum()))
 
 
 def _pcd_whole(p: Path, key: str, text: str) -> int:

@@ -564,6 +564,15 @@ def test_pcd_with_nan_points_is_counted_and_truncated_pcd_named(tmp_path):
     (tmp_path / "a.pcd").write_text(head + "1 2 3\nnan nan nan\n4 5 6\n")
     c = read_pcd(tmp_path / "a.pcd")
     assert c.n_dropped == 1 and c.points_xyz.shape == (2, 3)
+    # before: kept, and projected into numpy overflow RuntimeWarnings ("overflow encountered in square"): a point
+    # at 1e308 m (ascii), or 1e37 m (a float32 whose exponent byte was hit), is damage
+    (tmp_path / "f.pcd").write_text(head + "1 2 3\n-1e308 2 3\n4 5 6\n")
+    c = read_pcd(tmp_path / "f.pcd")
+    assert (c.n_dropped, c.n_far) == (0, 1) and c.points_xyz.tolist() == [[1, 2, 3], [4, 5, 6]]
+    binary = head.replace("DATA ascii", "DATA binary").encode()
+    (tmp_path / "g.pcd").write_bytes(binary + np.array([[1, 2, 3], [1e37, 0, 1], [np.nan, 0, 0]], "<f4").tobytes())
+    c = read_pcd(tmp_path / "g.pcd")
+    assert (c.n_dropped, c.n_far) == (1, 1) and c.points_xyz.tolist() == [[1, 2, 3]]
     (tmp_path / "b.pcd").write_text(head + "1 2 3\n")
     with pytest.raises(ReaderError, match=r"b.pcd: PCD says 3 points of 3 fields, data holds"):
         read_pcd(tmp_path / "b.pcd")
@@ -746,6 +755,10 @@ def test_project_lidar_refuses_when_nothing_projects(tmp_path, monkeypatch, caps
     pcd.write_text(head + "nan nan nan\nnan 0 1\n")
     assert one_error(monkeypatch, capsys, *args) == (
         f"saa: error: {pcd}: no finite point to project (2 non-finite point(s) dropped)"
+    )
+    pcd.write_text(head + "nan nan nan\n1e30 0 1\n")
+    assert one_error(monkeypatch, capsys, *args) == (
+        f"saa: error: {pcd}: no finite point to project (1 non-finite point(s) dropped, 1 beyond 10000 m dropped)"
     )
     pcd.write_text(head + "0 0 -5\n1 0 -5\n")  # both behind the camera
     assert one_error(monkeypatch, capsys, *args) == (
