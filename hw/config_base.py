@@ -41,6 +41,45 @@ class StrictConfig(BaseModel):
                 out[name] = _over(default, value)
         return data if out is None else out
 
+    @model_validator(mode="before")
+    @classmethod
+    def _no_booleans_for_numbers(cls, data):
+        # pydantic's lax mode reads a YAML boolean as a number (min_range_m: no -> 0.0, rate_hz: yes -> 1.0): a
+        # wrong type taken without a word. Refused here, field by field, into lists, tuples and mappings.
+        if not isinstance(data, dict):
+            return data
+        for name, field in cls.model_fields.items():
+            found = _boolean_for_number(field.annotation, data.get(field.alias or name), name)
+            if found is not None:
+                raise ValueError(f"{found[0]}: expected a number, got a boolean ({str(found[1]).lower()})")
+        return data
+
+
+def _boolean_for_number(annotation, value, where: str) -> tuple[str, bool] | None:
+    """(where, value) of the first boolean in ``value`` at a place ``annotation`` wants an int or float, else None."""
+    import types
+    import typing
+
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is typing.Annotated:
+        return _boolean_for_number(args[0], value, where)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in args if a is not type(None)]
+        if isinstance(value, bool):  # a boolean is wrong only when every option is a number
+            return (where, value) if options and all(a in (int, float) for a in options) else None
+        containers = [a for a in options if isinstance(value, list | tuple) and typing.get_origin(a) in (list, tuple)
+                      or isinstance(value, dict) and typing.get_origin(a) is dict]
+        return _boolean_for_number(containers[0], value, where) if containers else None
+    if isinstance(value, bool):
+        return (where, value) if annotation in (int, float) else None
+    if isinstance(value, list | tuple) and origin in (list, tuple):
+        each = args if origin is tuple and Ellipsis not in args else [args[0] if args else None] * len(value)
+        return next((w for i, (a, v) in enumerate(zip(each, value, strict=False))
+                     if (w := _boolean_for_number(a, v, f"{where}[{i}]"))), None)
+    if isinstance(value, dict) and origin is dict and len(args) == 2:
+        return next((w for k, v in value.items() if (w := _boolean_for_number(args[1], v, f"{where}.{k}"))), None)
+    return None
+
 
 def _over(default: BaseModel, value: dict) -> dict:
     """``value`` (a partial mapping) over the fields ``default`` sets explicitly, recursively into sub-sections."""

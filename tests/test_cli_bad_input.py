@@ -818,6 +818,28 @@ def test_configs_refuse_non_finite_floats(tmp_path, monkeypatch, capsys):
         TrackerConfig(max_innovation_m=math.nan)
 
 
+def test_configs_refuse_a_boolean_where_a_number_is_due(tmp_path, monkeypatch, capsys):
+    # before: pydantic's lax mode took each as a number without a word (min_range_m: no -> 0.0 m, rate_hz: yes ->
+    # 1 Hz, a lever arm of [true, 0, 0] -> 1 m)
+    p = tmp_path / "c.yaml"
+    for text, where, value in (
+        ("rig:\n  lidar:\n    min_range_m: no\n", "rig.lidar: min_range_m", "false"),
+        ("rig:\n  imu:\n    rate_hz: yes\n", "rig.imu: rate_hz", "true"),
+        ("rig:\n  gnss_lever_arm_m: [true, 0, 0]\n", "rig: gnss_lever_arm_m[0]", "true"),
+        ("rig:\n  lidar:\n    elevations_deg: [-1.0, false]\n", "rig.lidar: elevations_deg[1]", "false"),
+        ("live:\n  pipeline:\n    max_nav_backlog: true\n", "live.pipeline: max_nav_backlog", "true"),
+        ("live:\n  mavlink:\n    streams_hz: {ATTITUDE: true}\n", "live.mavlink: streams_hz.ATTITUDE", "true"),
+    ):
+        assert _show_error(monkeypatch, capsys, p, text) == (
+            f"saa: error: {p}: invalid configuration: {where}: expected a number, got a boolean ({value})"
+        )
+    # a boolean where one is due, and numbers where numbers are, are read as before
+    p.write_text("live:\n  record:\n    camera_jpeg: no\n  pipeline:\n    max_nav_backlog: 3\nrig:\n  imu:\n"
+                 "    rate_hz: 100\n")
+    code, out, err = run_saa(monkeypatch, capsys, "config", "show", "--config", p)
+    assert code == 0 and "camera_jpeg: false" in out and "max_nav_backlog: 3" in out and "rate_hz: 100.0" in out
+
+
 def test_a_nav_section_that_is_no_mapping_is_named_not_a_traceback(tmp_path, monkeypatch, capsys):
     # before: "nav: 5" and "nav: [1, 2]" ended in a TypeError traceback from dict(5) in the rig merge, "nav: abc" in
     # "(root): dictionary update sequence element #0 has length 1; 2 is required"; a bad nav.rig was reported as
