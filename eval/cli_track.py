@@ -56,6 +56,9 @@ def track_eval(
 
     if detections and len(detections) != len(tracks):
         raise ConfigError(f"--detections given {len(detections)} times for {len(tracks)} track file(s): give one each")
+    folders = [str(p) for p in list(tracks) + list(detections or []) if Path(p).is_dir()]
+    if folders:  # before: "not found", of a path that is there
+        raise IsADirectoryError(f"input file(s) {', '.join(folders)}: a folder, expected a CSV file")
     missing = [str(p) for p in list(tracks) + list(detections or []) if not Path(p).is_file()]
     if missing:
         raise FileNotFoundError(f"input file(s) not found: {', '.join(missing)}")

@@ -321,6 +321,13 @@ def test_track_eval_bad_files_and_options(tmp_path, monkeypatch, capsys):
     assert one_error(monkeypatch, capsys, "track-eval", good, "--out", out, "--detections", png) == (
         f"saa: error: detections file {png}: not a CSV text file (byte 0 is not UTF-8)"
     )
+    # before: "input file(s) not found: ..." of a folder that is there
+    assert one_error(monkeypatch, capsys, "track-eval", tmp_path, "--out", out) == (
+        f"saa: error: input file(s) {tmp_path}: a folder, expected a CSV file"
+    )
+    assert one_error(monkeypatch, capsys, "track-eval", tmp_path / "nope.csv", "--out", out) == (
+        f"saa: error: input file(s) not found: {tmp_path / 'nope.csv'}"
+    )
     assert not out.exists()
 
 
