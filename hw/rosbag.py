@@ -17,7 +17,8 @@ std_msgs/String                     json     only when its topic is asked for: :
 ==================================  =======  =====================================================================
 
 Bags that were never closed (a writer killed by SIGKILL, see :mod:`hw.bag_writer`) are read too: an mcap without
-its summary and footer is salvaged up to its last complete record into a temporary copy, and an sqlite3 database
+its summary and footer is salvaged up to its last complete record into a temporary copy (so is one whose summary, the
+index at its end, is damaged: its records are scanned instead, and that is counted in ``skipped``), and an sqlite3 database
 with a left-over ``-wal``/``-journal`` file is recovered by SQLite itself in a temporary copy (the original may be
 read-only). A truncated sqlite3 file (a copy cut short, a full disk) is salvaged page by page into a temporary copy
 (:func:`salvage_sqlite`): the missing pages, and the messages lost with them where the bag's metadata row tells, are
@@ -428,6 +429,20 @@ def _sqlite_damage(err: Exception) -> bool:
     return "malformed" in str(err).lower() or type(err).__name__ == "CorruptError"
 
 
+# What rosbags' mcap reader raises on opening a file whose summary is damaged, besides its own AnyReaderError: a
+# length read from garbage (MemoryError, OverflowError: a read of 2**64 bytes), a record cut by it (struct.error),
+# text that is no UTF-8 (a ValueError), a seek before the start (OSError), a channel with no schema (KeyError).
+_MCAP_INDEX_ERRORS = (MemoryError, OverflowError, struct.error, OSError, KeyError, ValueError)
+
+
+def _open_error_text(err: BaseException) -> str:
+    """rosbags' error on one line (its YAML errors span lines); a length or offset read from garbage says so."""
+    reason = " ".join(str(err).split())
+    if isinstance(err, MemoryError | OverflowError | struct.error):
+        return f"a damaged length or offset field ({type(err).__name__}{': ' + reason if reason else ''})"
+    return reason
+
+
 def _zstd_error() -> type[Exception]:
     """The zstd module's error class, from where rosbags takes zstd (Python 3.14's, else the backport)."""
     try:
@@ -740,6 +755,49 @@ class RosbagRecording(Recording):
         with db.open("rb") as f:
             return db if f.read(16) == b"SQLite format 3\x00" else None
 
+    def _open_scanned_mcap(self, err: BaseException) -> None:
+        """Open the bag's one mcap file, whose summary (the index at its end) did not read, from a copy of its
+        records (:func:`salvage_mcap`), scanned in file order as an unclosed one is; ``err`` is raised again when
+        there is no such file or the copy does not open either (the damage is not the summary's)."""
+        from rosbags.highlevel import AnyReader
+
+        p = self.path
+        files = [p] if p.is_file() else sorted(p.glob("*.mcap")) if not any(p.glob("*.db3")) else []
+        if self._salvaged or len(files) != 1 or files[0].suffix.lower() != ".mcap":
+            raise err
+        mc = files[0]
+        try:  # the file alone: when it opens, the damage is elsewhere (the folder's metadata.yaml), said by err
+            probe = AnyReader([mc], default_typestore=self._typestore)
+            probe.open()
+        except Exception:  # noqa: BLE001 - its summary does not read: scanned below
+            pass
+        else:
+            probe.close()
+            raise err
+        if self._reader is not None:
+            with contextlib.suppress(Exception):  # the reader that failed to open: closing it must not mask err
+                self._reader.close()
+            self._reader = None
+        if self._tmp is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="saa-mcap-")
+        out_dir = Path(self._tmp.name) / "scanned"
+        out_dir.mkdir(exist_ok=True)
+        try:
+            fixed, dropped = salvage_mcap(mc, out_dir)
+            reader = AnyReader([fixed], default_typestore=self._typestore)
+            reader.open()
+        except Exception as scan_err:  # noqa: BLE001 - rosbags raises ReaderError, struct.error, zlib errors ...
+            self.close()
+            raise ReaderError(f"{self.path}: cannot open bag: its mcap summary (index) does not read "
+                              f"({_open_error_text(err)}), nor do its records when scanned "
+                              f"({_open_error_text(scan_err)})") from err
+        self._reader, self._salvaged = reader, True
+        self.skipped.skip(mc.name, "mcap files whose summary (index) does not read: their records scanned instead")
+        with mc.open("rb") as fh:  # the copy ends where the records stop: at DataEnd (nothing lost) or at damage
+            fh.seek(mc.stat().st_size - dropped)
+            if fh.read(1) != b"\x0f":
+                self.skipped.skip(mc.name, "bytes not read after a damaged mcap record", dropped)
+
     def _salvaged_sqlite(self, db: Path) -> Path:
         """A complete copy of ``db`` with every message its pages still hold (:func:`salvage_sqlite`: through SQLite
         up to a damaged page, then from the leaf pages), what was lost counted."""
@@ -791,10 +849,13 @@ class RosbagRecording(Recording):
             except AnyReaderError as err:
                 db = self._sqlite_file() if _sqlite_damage(err) else None
                 if db is None:
-                    raise
-                # a db3 whose damaged pages SQLite refuses at opening: read what its pages still hold
-                self._reader = AnyReader([self._salvaged_sqlite(db)], default_typestore=default)
-                self._reader.open()
+                    self._open_scanned_mcap(err)
+                else:
+                    # a db3 whose damaged pages SQLite refuses at opening: read what its pages still hold
+                    self._reader = AnyReader([self._salvaged_sqlite(db)], default_typestore=default)
+                    self._reader.open()
+            except _MCAP_INDEX_ERRORS as err:
+                self._open_scanned_mcap(err)
         except (EOFError, _zstd_error()) as err:
             # a file-compressed bag (compression_mode: file) is decompressed whole on opening. EOFError must not
             # escape: click takes it for end of input at a prompt, and the CLI would say "saa: interrupted"
@@ -802,9 +863,9 @@ class RosbagRecording(Recording):
             what = "cut short" if isinstance(err, EOFError) else "damaged"
             raise ReaderError(f"{self.path}: cannot open bag: its zstd-compressed storage file is {what} "
                               f"({type(err).__name__}: {err})") from err
-        except (AnyReaderError, OSError, KeyError, ValueError) as err:
+        except (AnyReaderError, *_MCAP_INDEX_ERRORS) as err:
             self.close()
-            reason = " ".join(str(err).split())  # rosbags' YAML errors span lines: the CLI prints one
+            reason = _open_error_text(err)
             # rosbags' own words for a key missing from metadata.yaml, or one of the wrong type, do not name the file
             if missing := re.fullmatch(r"A metadata key is missing KeyError\((.*)\)\.?", reason):
                 reason = f"metadata.yaml: missing key {missing.group(1)}"

@@ -557,6 +557,38 @@ def test_unclosed_and_truncated_mcap_is_salvaged_up_to_last_complete_chunk(tmp_p
         salvage_mcap(bad, tmp_path)
 
 
+def test_mcap_with_a_damaged_summary_is_read_by_scanning_its_records(tmp_path):
+    # before: a MemoryError (zeroed summary: a record length read as 2**63) or OverflowError (0xff lengths) traceback
+    # from rosbags' index read, although every message record before the summary was intact
+    import struct
+
+    from hw.bag_writer import BagWriter
+
+    path = tmp_path / "m"
+    with BagWriter(path, storage="mcap") as w:
+        for i in range(300):
+            w.write("/imu", ImuSample(T0 + i * 5_000_000, np.zeros(3), np.full(3, i / 10.0)))
+            if i in (99, 199):
+                w.flush()
+    mc = path / "m.mcap"
+    full = mc.read_bytes()
+    (summary_start,) = struct.unpack_from("<Q", full, len(full) - 37 + 9)  # the footer's summary offset
+    for damaged in (full[:summary_start] + bytes(64) + full[summary_start + 64:],
+                    full[:summary_start + 1] + b"\xff" * 8 + full[summary_start + 9:]):
+        mc.write_bytes(damaged)
+        for target in (path, mc):
+            with open_recording(target) as rec:
+                got = list(rec)
+                assert dict(rec.skipped) == {
+                    ("m.mcap", "mcap files whose summary (index) does not read: their records scanned instead"): 1}
+            assert [round(r.gyro_radps[0] * 10) for r in got] == list(range(300))
+    # bytes inserted into a chunk: the summary offsets are off, and the chunk fails its CRC when scanned
+    mc.write_bytes(full[:summary_start // 2] + bytes(100) + full[summary_start // 2:])
+    with pytest.raises(ReaderError, match=r"m.mcap: cannot open bag: its mcap summary \(index\) does not read "
+                                          r"\(.*\), nor do its records when scanned \(.*\)$"):
+        open_recording(mc)
+
+
 @pytest.mark.parametrize("cut", [0.97, 0.6, 0.15])
 def test_truncated_sqlite3_bag_is_salvaged_page_by_page(tmp_path, cut):
     """SQLite refused a cut .db3 whole ("database disk image is malformed"); now every message whose pages survived is
