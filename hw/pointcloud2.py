@@ -153,13 +153,23 @@ def point_times_ns(
         if u == "ns" and is_int:
             return np.asarray(values).astype(np.int64)
         # subtract the stamp before scaling so float64 keeps sub-microsecond precision for epoch-second values
-        return np.int64(stamp_ns) + np.rint((v - stamp_ns / scale) * scale).astype(np.int64)
+        return np.int64(stamp_ns) + _ns_offsets(np.rint((v - stamp_ns / scale) * scale), values, u)
     if unit is None:
         if is_int:
             unit = "ns" if span >= 2e6 else "us"
         else:
             unit = next(u for u, lim in (("s", 2.0), ("ms", 2e3), ("us", 2e6), ("ns", np.inf)) if span <= lim)
-    return np.int64(stamp_ns) + np.rint(v * _UNIT_NS[unit]).astype(np.int64)
+    return np.int64(stamp_ns) + _ns_offsets(np.rint(v * _UNIT_NS[unit]), values, unit)
+
+
+def _ns_offsets(offsets: np.ndarray, values: np.ndarray, unit: str) -> np.ndarray:
+    """Float ns offsets from the stamp as int64; a damaged time value (1e30) that no int64 holds is a DecodeError
+    (numpy's cast would give a RuntimeWarning and INT64_MIN)."""
+    bad = ~(np.abs(offsets) < 2.0**62)
+    if bad.any():
+        raise DecodeError(f"point time field: {int(bad.sum())} value(s) beyond the int64 ns clock, e.g. "
+                          f"{float(np.asarray(values)[bad][0]):g} {unit}")
+    return offsets.astype(np.int64)
 
 
 def azimuth_times_ns(

@@ -351,6 +351,28 @@ def test_ros1_velodyne_cloud_stamped_at_end_nan_points_dropped_with_their_times(
     np.testing.assert_array_equal(scan.ring, pts["ring"][keep])
 
 
+def test_cloud_with_a_point_time_no_int64_holds_is_one_counted_bad_message(tmp_path):
+    # before: numpy's "RuntimeWarning: invalid value encountered in cast" on stderr (saa info, localize), the times
+    # became INT64_MIN and the message was dropped later as a RecordError of the scan
+    import warnings
+
+    times = np.linspace(-0.1, 0.0, 50).astype(np.float32)
+    times[7] = 4e23  # an exponent byte hit: finite, but beyond int64 in any unit
+    path = tmp_path / "v.bag"
+    b = Ros1Bag(path)
+    b.cloud("/velodyne_points", T0, vlp16_points(50, times))
+    b.cloud("/velodyne_points", T0 + 100_000_000, vlp16_points(50, np.linspace(-0.1, 0.0, 50).astype(np.float32)))
+    b.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with open_recording(path) as rec:
+            scans = list(rec)
+            assert dict(rec.skipped) == {("/velodyne_points", "bad messages (DecodeError)"): 1}
+            assert rec.last_error == ("/velodyne_points message #0: point time field: 1 value(s) beyond the int64 ns "
+                                      "clock, e.g. 4e+23 ns")
+    assert len(scans) == 1 and abs(scans[0].t_ns - T0) <= 2  # float32 seconds
+
+
 def test_unsorted_integer_ns_time_field_is_sorted_stably(tmp_path):
     n = 100
     rng = np.random.default_rng(3)
