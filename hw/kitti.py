@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hw.errors import ReaderError
+from hw.errors import ConfigError, ReaderError
 from hw.recording import Recording, StreamInfo, merge_in_time
 from hw.records import (
     MAX_IMU_ACCEL_MPS2,
@@ -476,6 +476,41 @@ def kitti_scan_to_lidar_scan(
 # ------------------------------------------------------------------------------------------------ the reader
 
 
+MAX_SCAN_PERIOD_S = 1.0  # a spinning LIDAR turns at 5-20 Hz; a longer "period" is a unit slip (ms, ns)
+_MAX_OPTION_S = (2**63 - 1) / 1e9  # the largest time whose ns fit an int64 (292 years)
+
+
+def _option_s(name: str, value, max_s: float | None = None) -> float:
+    """A KittiRecording option in seconds as a float: finite, within the int64 ns range, and in (0, max_s] when
+    ``max_s`` is given; else :class:`ConfigError` naming it."""
+    if isinstance(value, str | bytes | bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ConfigError(f"KittiRecording: {name} must be a number of seconds, got {value!r}")
+    v = float(value)
+    if not np.isfinite(v):
+        raise ConfigError(f"KittiRecording: {name} must be a finite time in seconds, got {value!r}")
+    if abs(v) >= _MAX_OPTION_S:
+        raise ConfigError(f"KittiRecording: {name} is {value!r} s, beyond the int64 ns clock (a time in ns?)")
+    if max_s is not None and not 0.0 < v <= max_s:
+        raise ConfigError(f"KittiRecording: {name} must be in (0, {max_s:g}] s, got {value!r} (a value in ms or ns?)")
+    return v
+
+
+def _origin_lla(value) -> tuple[float, float, float]:
+    """``gnss_origin_lla`` as (lat deg, lon deg, height m): three finite numbers, lat/lon in range."""
+    try:
+        if isinstance(value, str | bytes):
+            raise TypeError("a string")
+        lla = tuple(float(v) for v in value)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"KittiRecording: gnss_origin_lla must be (lat deg, lon deg, height m), got {value!r}") from err
+    if len(lla) != 3 or not all(np.isfinite(lla)) or not (-90.0 <= lla[0] <= 90.0 and -180.0 <= lla[1] <= 180.0):
+        raise ConfigError(
+            f"KittiRecording: gnss_origin_lla must be three finite numbers (lat -90..90 deg, lon -180..180 deg, "
+            f"height m), got {value!r}"
+        )
+    return lla
+
+
 class KittiRecording(Recording):
     """Records of a KITTI folder on one clock (see the module docstring for frames, clock and calibration).
 
@@ -493,7 +528,8 @@ class KittiRecording(Recording):
                 (ENU about the first fix, R = Rz(yaw) Ry(pitch) Rx(roll)), IMU is its ax..az / wx..wz.
 
     options: truth_t0_s (46535.00, shared layout), gnss_origin_lla (shared layout), time_offset_s (0.0,
-    odometry layout), scan_period_s (0.1), sequence (odometry root).
+    odometry layout), scan_period_s (0.1), sequence (odometry root). Times are float seconds (scan_period_s in
+    (0, 1]); a bad option is a :class:`ConfigError` naming it.
 
     Bad input: a damaged sample (an IMU/GPS row, an oxts/data file, an oxts stamp out of sequence, a truncated
     scan) is counted in ``skipped`` and dropped from the streams made from it; a raw scan whose end stamp is not
@@ -521,10 +557,12 @@ class KittiRecording(Recording):
             )
         self.layout = layout
         self.kinds_wanted = set(kinds) if kinds is not None else None
-        self.truth_t0_s = float(truth_t0_s)
-        self.gnss_origin_lla = tuple(gnss_origin_lla) if gnss_origin_lla is not None else KITTI_NOMINAL_ORIGIN_LLA
-        self.time_offset_s = float(time_offset_s)
-        self.scan_period_s = float(scan_period_s)
+        # Checked up front: a NaN or a time in ns (46535e9) became INT64_MIN stamps (truth dropped as duplicates), a
+        # NaN period 'cannot convert float NaN to integer', an origin of two numbers an unpacking ValueError.
+        self.truth_t0_s = _option_s("truth_t0_s", truth_t0_s)
+        self.gnss_origin_lla = _origin_lla(gnss_origin_lla) if gnss_origin_lla is not None else KITTI_NOMINAL_ORIGIN_LLA
+        self.time_offset_s = _option_s("time_offset_s", time_offset_s)
+        self.scan_period_s = _option_s("scan_period_s", scan_period_s, max_s=MAX_SCAN_PERIOD_S)
         self.sequence = sequence
         self.calib_notes: list[str] = []
         self.T_body_lidar = np.eye(4)

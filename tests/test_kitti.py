@@ -654,3 +654,33 @@ def test_raw_scan_with_an_implausible_end_stamp_is_counted_and_timed_by_the_nomi
     (velo / "timestamps_end.txt").write_text("".join(_stamp(t) + "\n" for t in end[:3]))
     with pytest.raises(ReaderError, match="timestamps_end.txt: 3 stamps but timestamps_start.txt has 4"):
         KittiRecording(drive)
+
+
+@pytest.mark.parametrize(
+    ("option", "value", "message"),
+    [
+        # before: INT64_MIN truth stamps with a numpy cast warning, all but one pose dropped as duplicates
+        ("truth_t0_s", float("nan"), "truth_t0_s must be a finite time in seconds, got nan"),
+        ("truth_t0_s", 46_535_000_000_000, r"truth_t0_s is 46535000000000 s, beyond the int64 ns clock \(a time in ns\?\)"),
+        ("truth_t0_s", "46535", "truth_t0_s must be a number of seconds, got '46535'"),
+        ("time_offset_s", float("inf"), "time_offset_s must be a finite time in seconds"),
+        # before: 'cannot convert float NaN to integer'; a period in ns put the scans 5e7 s before the truth
+        ("scan_period_s", float("nan"), "scan_period_s must be a finite time in seconds"),
+        ("scan_period_s", 100_000_000, r"scan_period_s must be in \(0, 1\] s, got 100000000 \(a value in ms or ns\?\)"),
+        ("scan_period_s", -0.1, r"scan_period_s must be in \(0, 1\] s, got -0.1"),
+        # before: 'not enough values to unpack', or a latitude of 200 deg used as it was
+        ("gnss_origin_lla", (49.0, 8.4), r"gnss_origin_lla must be three finite numbers .*got \(49.0, 8.4\)"),
+        ("gnss_origin_lla", (200.0, 8.4, 115.0), "gnss_origin_lla must be three finite numbers"),
+        ("gnss_origin_lla", "49 8.4 115", "gnss_origin_lla must be"),
+    ],
+)
+def test_bad_options_are_one_config_error_naming_the_option(tmp_path, option, value, message):
+    from hw.errors import ConfigError
+
+    d = _shared_folder(tmp_path / "k")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no numpy cast warning on the way
+        with pytest.raises(ConfigError, match=f"KittiRecording: {message}"):
+            open_recording(d, **{option: value})
+    with KittiRecording(d, truth_t0_s=np.float64(1.0), scan_period_s=0.1, gnss_origin_lla=[49, 8, 100]) as rec:
+        assert rec.truth_t0_s == 1.0 and rec.gnss_origin_lla == (49.0, 8.0, 100.0)
