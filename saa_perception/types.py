@@ -74,7 +74,18 @@ class Detection:
         object.__setattr__(self, "cov_world_m2", _cov("Detection.cov_world_m2", self.cov_world_m2, 3))
         object.__setattr__(self, "position_body_m", _vec("Detection.position_body_m", self.position_body_m, 3))
         object.__setattr__(self, "extent_m", _vec("Detection.extent_m", self.extent_m, 3))
-        object.__setattr__(self, "camera_score", float(self.camera_score))
+        # camera_confirmed="no" was truthy: a camera-confirmed detection, which confirms its track at once
+        if not isinstance(self.camera_confirmed, bool | np.bool_):
+            raise RecordError(f"Detection.camera_confirmed: expected a bool, got {type(self.camera_confirmed).__name__}")
+        object.__setattr__(self, "camera_confirmed", bool(self.camera_confirmed))
+        if isinstance(self.n_points, bool) or not isinstance(self.n_points, int | np.integer) or self.n_points < 0:
+            raise RecordError(f"Detection.n_points: expected a point count (integer >= 0), got {self.n_points!r}")
+        object.__setattr__(self, "n_points", int(self.n_points))
+        for name in ("range_m", "camera_score"):  # NaN: not known
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
+                raise RecordError(f"Detection.{name}: expected a number (NaN: unknown), got {v!r}")
+            object.__setattr__(self, name, float(v))
 
 
 @dataclass(frozen=True, slots=True)

@@ -507,6 +507,26 @@ def test_bad_detection_covariances_are_refused_and_rounding_is_not():
     assert with_cov(c).cov_world_m2[1, 0] == c[1, 0]
 
 
+def test_detection_flags_and_counts_are_checked():
+    from hw.errors import RecordError
+
+    # before: "no" is truthy, so the detection counted as camera-confirmed and confirmed its track on its own
+    with pytest.raises(RecordError, match="Detection.camera_confirmed: expected a bool, got str"):
+        Detection(NS, np.zeros(3), np.eye(3), camera_confirmed="no")
+    with pytest.raises(RecordError, match=r"Detection.n_points: expected a point count \(integer >= 0\), got 2.5"):
+        Detection(NS, np.zeros(3), np.eye(3), n_points=2.5)
+    with pytest.raises(RecordError, match="Detection.n_points: .* got -1"):
+        Detection(NS, np.zeros(3), np.eye(3), n_points=-1)
+    with pytest.raises(RecordError, match=r"Detection.range_m: expected a number \(NaN: unknown\), got '12'"):
+        Detection(NS, np.zeros(3), np.eye(3), range_m="12")
+    with pytest.raises(RecordError, match="Detection.camera_score: expected a number"):  # was float()'s ValueError
+        Detection(NS, np.zeros(3), np.eye(3), camera_score="x")
+    d = Detection(NS, np.zeros(3), np.eye(3), n_points=np.int64(7), range_m=np.float32(3.5),
+                  camera_confirmed=np.bool_(True))
+    assert (d.n_points, d.range_m, d.camera_confirmed) == (7, 3.5, True) and type(d.camera_confirmed) is bool
+    assert math.isnan(det(1.0, [0, 0, 0]).range_m) and math.isnan(det(1.0, [0, 0, 0]).camera_score)
+
+
 def test_detections_that_are_not_a_sequence_of_detection_are_refused_and_a_generator_is_not_lost():
     tr = build_tracker(TrackerConfig(kind="cv_kf", confirm_m=1, confirm_n=1))
     with pytest.raises(TrackingError, match="detections must be a sequence of Detection .* got NoneType"):
