@@ -5,6 +5,7 @@ All positions are in the ``world`` frame (gravity-aligned ENU, origin at the sta
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -153,7 +154,13 @@ class TrackEstimate:
         return self.status in ("confirmed", "coasting")
 
     def predict_position(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """Position and covariance at ``dt_s`` ahead, interpolated linearly between the sampled predictions."""
+        """Position and covariance at ``dt_s`` (s, finite, >= 0) ahead, interpolated linearly between the sampled
+        predictions."""
+        # NaN gave NaN positions; a negative dt_s was clipped to the track time (the present position, not the past)
+        if isinstance(dt_s, bool) or not isinstance(dt_s, int | float | np.integer | np.floating) or not (
+            math.isfinite(dt_s) and dt_s >= 0.0
+        ):
+            raise RecordError(f"TrackEstimate.predict_position: dt_s must be a finite time >= 0 s ahead, got {dt_s!r}")
         if not self.predictions:
             cov = self.cov_pv[:3, :3] + (dt_s**2) * self.cov_pv[3:, 3:]
             return self.position_m + dt_s * self.velocity_mps, cov

@@ -580,6 +580,22 @@ def test_track_estimates_refuse_float_stamps_and_bad_predictions():
     assert track(t_ns=np.int64(NS)).t_ns == NS and type(track(t_ns=np.int64(NS)).t_ns) is int
 
 
+def test_predict_position_refuses_a_nan_negative_or_non_number_horizon():
+    from hw.errors import RecordError
+    from saa_perception.types import PredictedState, TrackEstimate
+
+    preds = (PredictedState(1.0, np.array([1.0, 0, 0]), np.eye(3), np.array([1.0, 0, 0])),)
+    for p in ((), preds):
+        tr = TrackEstimate(1, NS, np.zeros(3), np.array([1.0, 0, 0]), np.eye(6), predictions=p)
+        # before: NaN positions and covariance; -1 s was the present position with sampled predictions and
+        # the position 1 s back without them
+        for bad in (float("nan"), float("inf"), -1.0, "1", None):
+            with pytest.raises(RecordError, match=r"predict_position: dt_s must be a finite time >= 0 s ahead, got "):
+                tr.predict_position(bad)
+        np.testing.assert_allclose(tr.predict_position(0.5)[0], [0.5, 0, 0])
+        np.testing.assert_allclose(tr.predict_position(np.int64(2))[0], [2.0, 0, 0])
+
+
 def test_reading_the_tracker_config_imports_neither_gtsam_nor_scipy_stats_or_optimize():
     # before: importing TrackerConfig (eval.config does, for every command) loaded GTSAM, scipy.stats and
     # scipy.optimize through the estimators: about a second of the 1.8 s eval.config took
