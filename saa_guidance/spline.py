@@ -24,6 +24,7 @@ Pure maths: no I/O. Positions in m (world ENU), times in s relative to the traje
 from __future__ import annotations
 
 import bisect
+import math
 
 import numpy as np
 
@@ -143,7 +144,7 @@ class CubicSplineTrajectory:
             P, V = np.stack([p0, p1]), np.stack([v0, v1])
         except ValueError as err:  # numpy's 'all input arrays must have the same shape'
             raise ConfigError(f"from_boundary: p0, v0, p1, v1 must each be 3 numbers: {err}") from err
-        return cls([t0_s, t0_s + float(duration_s)], P, V)
+        return cls([t0_s, t0_s + _positive("from_boundary: duration_s", duration_s)], P, V)
 
     # ----------------------------------------------------------------------------------------------- queries
     @property
@@ -155,7 +156,7 @@ class CubicSplineTrajectory:
         return float(self.knot_times_s[-1])
 
     def _segment(self, t_s) -> tuple[np.ndarray, np.ndarray]:
-        t = np.clip(np.asarray(t_s, dtype=np.float64), self.t_start_s, self.t_end_s)
+        t = np.clip(t_s, self.t_start_s, self.t_end_s)
         i = np.clip(np.searchsorted(self.knot_times_s, t, side="right") - 1, 0, len(self.coeffs) - 1)
         return i, t - self.knot_times_s[i]
 
@@ -166,8 +167,10 @@ class CubicSplineTrajectory:
         unless the last knot velocity is non-zero, in which case it continues at that constant velocity).
         """
         if isinstance(t_s, float | int) and not isinstance(t_s, bool):
+            if not math.isfinite(t_s):  # NaN sampled as NaN; inf past the end as inf * 0 = NaN
+                raise ConfigError(f"sample: t_s must be a finite time in s, got {t_s}")
             return self._sample_scalar(float(t_s))
-        t = np.asarray(t_s, dtype=np.float64)
+        t = _times("sample", t_s)
         i, tau = self._segment(t)
         c = self.coeffs[i]  # (..., 4, 3)
         tau3 = tau[..., None]
@@ -204,7 +207,7 @@ class CubicSplineTrajectory:
 
     def jerk(self, t_s) -> np.ndarray:
         """Jerk (m/s^3) at time(s) ``t_s`` (piecewise constant: 6 a_i3)."""
-        i, _ = self._segment(t_s)
+        i, _ = self._segment(_times("jerk", t_s))
         return 6.0 * self.coeffs[i][..., 3, :]
 
     def dense(self, step_s: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
@@ -218,12 +221,30 @@ class CubicSplineTrajectory:
         """Time in [t_lo_s, t_hi_s] whose position is closest to ``point_m`` (grid search, resolution step_s > 0)."""
         if not step_s > 0:  # one comparison: guidance calls this every step
             _positive("closest_time: step_s", step_s)
+        if not (math.isfinite(t_lo_s) and math.isfinite(t_hi_s)):  # NaN: 'cannot convert float NaN to integer'
+            raise ConfigError(f"closest_time: t_lo_s and t_hi_s must be finite times in s, got {t_lo_s}, {t_hi_s}")
+        point = np.asarray(point_m, dtype=np.float64)
+        if point.shape != (3,):  # a 2-D point: numpy's 'operands could not be broadcast together'
+            raise ConfigError(f"closest_time: point_m must be 3 coordinates (m), got shape {point.shape}")
         lo, hi = max(t_lo_s, self.t_start_s), min(t_hi_s, self.t_end_s)
         if hi <= lo:
             return float(np.clip(t_lo_s, self.t_start_s, self.t_end_s))
         t = np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / step_s)) + 1))
-        d2 = np.sum((self.sample(t)[0] - np.asarray(point_m, dtype=np.float64)) ** 2, axis=1)
+        d2 = np.sum((self.sample(t)[0] - point) ** 2, axis=1)
         return float(t[int(np.argmin(d2))])
+
+
+def _times(name: str, t_s) -> np.ndarray:
+    """``t_s`` as a float64 array of finite times (s), or :class:`ConfigError` naming the query."""
+    try:
+        if isinstance(t_s, str | bytes | bool):
+            raise TypeError(type(t_s).__name__)
+        t = np.asarray(t_s, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{name}: t_s must be times in s, got {t_s!r}") from err
+    if not np.isfinite(t).all():
+        raise ConfigError(f"{name}: t_s must be finite times in s, got {np.size(t) - np.isfinite(t).sum()} non-finite")
+    return t
 
 
 def _positive(name: str, value) -> float:

@@ -112,6 +112,29 @@ def test_spline_helpers_refuse_a_non_positive_step_and_bad_boundary_shapes():
         CubicSplineTrajectory.from_boundary([0, 0], [0, 0, 0], [1, 0, 0], [0, 0, 0], 1.0)
 
 
+def test_spline_queries_refuse_non_finite_times_and_a_point_that_is_not_3d():
+    tr = _mission()
+    nan = float("nan")
+    # before: NaN position, velocity and acceleration (inf: inf * 0 = NaN past the end), a jerk of the last segment
+    for t in (nan, float("inf"), np.float64(nan)):
+        with pytest.raises(ConfigError, match="sample: t_s must be a finite time in s, got "):
+            tr.sample(t)
+    with pytest.raises(ConfigError, match="sample: t_s must be finite times in s, got 1 non-finite"):
+        tr.sample(np.array([0.0, nan, 1.0]))
+    with pytest.raises(ConfigError, match="jerk: t_s must be finite times in s"):
+        tr.jerk(nan)
+    # before: 'cannot convert float NaN to integer', numpy's 'operands could not be broadcast together'
+    with pytest.raises(ConfigError, match="closest_time: t_lo_s and t_hi_s must be finite times in s, got nan, 10"):
+        tr.closest_time([1.0, 0, 10], nan, 10)
+    with pytest.raises(ConfigError, match=r"closest_time: point_m must be 3 coordinates \(m\), got shape \(2,\)"):
+        tr.closest_time([1.0, 0], 0.0, 10.0)
+    with pytest.raises(ConfigError, match="from_boundary: duration_s must be a number > 0, got 'x'"):  # was ValueError
+        CubicSplineTrajectory.from_boundary([0, 0, 0], [0, 0, 0], [1, 0, 0], [0, 0, 0], "x")
+    p, v, a = tr.sample(np.array([0.0, 1.0]))
+    assert p.shape == (2, 3) and np.allclose(tr.sample(1.0)[0], p[1]) and tr.jerk(1.0).shape == (3,)
+    assert 0.0 <= tr.closest_time([1.0, 0, 10], 0.0, 10.0) <= 10.0
+
+
 def test_hermite_rejects_non_positive_duration():
     with pytest.raises(ConfigError, match="duration_s must be > 0, got 0"):
         hermite_coefficients(np.zeros(3), np.zeros(3), np.ones(3), np.zeros(3), 0)
