@@ -158,6 +158,9 @@ class IntruderPipeline:
         """
         if not isinstance(scan, LidarScan):
             raise TrackingError(f"IntruderPipeline.step: expected a LidarScan, got {type(scan).__name__}")
+        # checked (and made an array) here: the map took T_world_lidar[:3, 3] of a nested list ('list indices must
+        # be integers or slices, not tuple') after the detector had converted its own copy
+        T_world_lidar = self.detector._transform("T_world_lidar", T_world_lidar)
         t = scan.t_end_ns
         if self._last_end_ns is not None and t <= self._last_end_ns:
             # the tracker refused it too, but only after the detector's memory and the static map had taken it

@@ -283,3 +283,17 @@ def test_the_pipeline_refuses_an_out_of_order_scan_before_the_detector_or_map_ta
         pipe.step(s1.points_xyz, T1)  # before: AttributeError 't_end_ns'
     s2, T2 = vlp16_scan((0, 0, 2), STREET, t_ns=2_100_000_000, seed=1)
     assert pipe.step(s2, T2).t_ns == s2.t_end_ns
+
+
+def test_the_pipeline_takes_a_nested_list_pose_and_refuses_a_bad_one_before_anything_changes():
+    from saa_perception.pipeline import IntruderPipeline
+
+    s1, T1 = vlp16_scan((0, 0, 2), STREET, t_ns=2_000_000_000)
+    ref = IntruderPipeline(T_body_lidar=np.eye(4), map_delay_scans=0).step(s1, T1)
+    pipe = IntruderPipeline(T_body_lidar=np.eye(4), map_delay_scans=0)
+    with pytest.raises(DetectionError, match=r"intruder detection: T_world_lidar: expected shape \(4x4\), got \(3, 3\)"):
+        pipe.step(s1, np.eye(3))
+    assert pipe.map.points.shape[0] == 0 and pipe.detector._scan_index == 0
+    # before: TypeError 'list indices must be integers or slices, not tuple' from the static map, after detection
+    out = pipe.step(s1, np.asarray(T1).tolist())
+    assert len(out.detections) == len(ref.detections) and pipe.map.points.shape[0] > 0
