@@ -25,11 +25,13 @@ Pure: numpy only, no I/O. Used by the demo and the live mode.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from hw.errors import ConfigError
 from hw.records import CameraFrame, LidarScan
 from saa_perception.camera_confirm import CameraConfirmation, CameraConfirmer
 from saa_perception.config import PerceptionConfig
@@ -41,9 +43,20 @@ __all__ = ["DelayedStaticMap", "IntruderPipeline", "PerceptionStep"]
 
 
 class DelayedStaticMap:
-    """World points of past scans, ``delay_scans`` behind the newest, one per voxel, within a radius."""
+    """World points of past scans, ``delay_scans`` (>= 0) behind the newest, one per ``voxel_m`` voxel, within
+    ``radius_m`` of the ownship (m, > 0, inf: no bound); a bad one is a :class:`hw.errors.ConfigError`."""
 
     def __init__(self, delay_scans: int = 10, voxel_m: float = 0.2, radius_m: float = 40.0) -> None:
+        # Checked: a voxel of 0 or NaN collapsed the map to one point (numpy divide and cast warnings), a negative
+        # radius kept it empty, a fractional delay was truncated; each silently let static clutter through.
+        if isinstance(delay_scans, bool) or not isinstance(delay_scans, int | np.integer) or delay_scans < 0:
+            raise ConfigError(f"DelayedStaticMap: delay_scans must be an integer >= 0 (scans), got {delay_scans!r}")
+        for name, v, inf_ok in (("voxel_m", voxel_m, False), ("radius_m", radius_m, True)):  # radius inf: no bound
+            if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating) or not (
+                v > 0 and (math.isfinite(v) or (inf_ok and v == math.inf))
+            ):
+                what = "a number of metres > 0 (inf: no bound)" if inf_ok else "a finite number of metres > 0"
+                raise ConfigError(f"DelayedStaticMap: {name} must be {what}, got {v!r}")
         self.delay_scans = int(delay_scans)
         self.voxel_m = float(voxel_m)
         self.radius_m = float(radius_m)

@@ -297,3 +297,26 @@ def test_the_pipeline_takes_a_nested_list_pose_and_refuses_a_bad_one_before_anyt
     # before: TypeError 'list indices must be integers or slices, not tuple' from the static map, after detection
     out = pipe.step(s1, np.asarray(T1).tolist())
     assert len(out.detections) == len(ref.detections) and pipe.map.points.shape[0] > 0
+
+
+@pytest.mark.parametrize(
+    ("option", "value", "message"),
+    [
+        # before: one point per 0 m voxel collapsed the map to a single point (numpy divide/cast warnings)
+        ("map_voxel_m", 0, "voxel_m must be a finite number of metres > 0, got 0"),
+        ("map_voxel_m", float("nan"), "voxel_m must be a finite number of metres > 0, got nan"),
+        ("map_radius_m", -1.0, r"radius_m must be a number of metres > 0 \(inf: no bound\), got -1.0"),  # was: empty
+        ("map_delay_scans", 2.7, r"delay_scans must be an integer >= 0 \(scans\), got 2.7"),  # was: truncated to 2
+        ("map_delay_scans", -1, "delay_scans must be an integer >= 0"),
+        ("map_delay_scans", "x", "delay_scans must be an integer >= 0"),  # was int()'s ValueError
+    ],
+)
+def test_the_pipelines_static_map_refuses_bad_parameters(option, value, message):
+    from hw.errors import ConfigError
+    from saa_perception.pipeline import DelayedStaticMap, IntruderPipeline
+
+    with pytest.raises(ConfigError, match=f"DelayedStaticMap: {message}"):
+        IntruderPipeline(T_body_lidar=np.eye(4), **{option: value})
+    m = DelayedStaticMap(np.int64(0), 0.5, np.inf)
+    m.add(np.array([[1.0, 0, 0], [1.1, 0, 0], [900.0, 0, 0]]), np.zeros(3))
+    assert m.points.shape == (2, 3)
