@@ -332,6 +332,11 @@ def open_recording(
             return _named(VectorNavRecording(p, kinds=kinds, **options), topics)
         if p.stat().st_size == 0:
             raise ReaderError(f"{p}: empty file (0 bytes), no VectorNav ASCII sentences")
+    if suffix == ".tlog":  # saa info lists one, so a user tries open_recording on it
+        raise ReaderError(
+            f"{p}: a MAVLink telemetry log holds autopilot telemetry, not sensor records: read it with "
+            "hw.mavlink.TlogReader (decoded telemetry) or hw.mavlink.read_tlog (raw messages)"
+        )
     raise ReaderError(
         f"{p}: unrecognised recording format '{suffix or p.name}' "
         "(expected .bag, ROS 2 bag folder/.mcap/.db3, KITTI folder, .pcap, .vnbin or VectorNav ASCII)"

@@ -63,3 +63,15 @@ def test_every_reader_refuses_to_be_read_after_close_as_a_bag_does(shared_data, 
         assert next(iter(rec)) is not None
     with pytest.raises(ReaderError, match="recording is closed"):
         iter(rec)
+
+
+def test_open_recording_on_a_tlog_says_which_reader_takes_it(tmp_path):
+    from hw.errors import ReaderError
+    from hw.recording import open_recording
+
+    p = tmp_path / "flight.tlog"
+    p.write_bytes(b"\0" * 64)
+    # before: "unrecognised recording format '.tlog'" (while saa info takes one), with no word of the tlog reader
+    with pytest.raises(ReaderError, match=r"flight.tlog: a MAVLink telemetry log holds autopilot telemetry, not sensor "
+                                          r"records: read it with hw.mavlink.TlogReader"):
+        open_recording(p)
