@@ -51,8 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from hw.errors import DecodeError, ReaderError, RecordError
-from hw.pointcloud2 import decode_cloud
+from hw.errors import ConfigError, DecodeError, ReaderError, RecordError
+from hw.pointcloud2 import _UNIT_NS, decode_cloud
 from hw.recording import Recording, StreamInfo, merge_in_time
 from hw.records import (
     MAX_IMU_ACCEL_MPS2,
@@ -550,6 +550,30 @@ class _Ros1BadChunks:
 # ------------------------------------------------------------------------------------------------ the reader
 
 
+MAX_SCAN_PERIOD_S = 1.0  # a spinning LIDAR turns at 5-20 Hz; a longer "period" is a unit slip (ms, ns)
+
+
+def _check_options(scan_period_s, point_time_unit, point_time_absolute, reorder_window_ns) -> None:
+    """:class:`ConfigError` naming a bad reader option. Unchecked, a NaN scan_period_s stamped azimuth-timed scans
+    at -7.8e18 ns (numpy cast warning), one in ns made a sweep last three years, point_time_absolute="no" was truthy
+    (relative times read as absolute), an unknown point_time_unit counted every cloud as a damaged message, and a
+    reorder window in seconds (0.2) became 0 ns."""
+    where = "RosbagRecording"
+    if (isinstance(scan_period_s, bool) or not isinstance(scan_period_s, int | float | np.integer | np.floating)
+            or not (np.isfinite(scan_period_s) and 0.0 < scan_period_s <= MAX_SCAN_PERIOD_S)):
+        raise ConfigError(
+            f"{where}: scan_period_s must be a sweep time in (0, {MAX_SCAN_PERIOD_S:g}] s, got {scan_period_s!r}")
+    if point_time_unit is not None and point_time_unit not in _UNIT_NS:
+        raise ConfigError(f"{where}: point_time_unit must be one of {', '.join(_UNIT_NS)} or None (detect), "
+                          f"got {point_time_unit!r}")
+    if point_time_absolute is not None and not isinstance(point_time_absolute, bool | np.bool_):
+        raise ConfigError(f"{where}: point_time_absolute must be True, False or None (detect), "
+                          f"got {point_time_absolute!r}")
+    if (isinstance(reorder_window_ns, bool) or not isinstance(reorder_window_ns, int | np.integer)
+            or reorder_window_ns < 0):
+        raise ConfigError(f"{where}: reorder_window_ns must be an integer >= 0 (ns), got {reorder_window_ns!r}")
+
+
 class RosbagRecording(Recording):
     """Records from a ROS 1 or ROS 2 bag, merged in header-stamp order.
 
@@ -575,9 +599,10 @@ class RosbagRecording(Recording):
         reorder_window_ns: int = 200_000_000,
     ) -> None:
         super().__init__(Path(path))
+        _check_options(scan_period_s, point_time_unit, point_time_absolute, reorder_window_ns)
         self.scan_period_s = float(scan_period_s)
         self.point_time_unit = point_time_unit
-        self.point_time_absolute = point_time_absolute
+        self.point_time_absolute = None if point_time_absolute is None else bool(point_time_absolute)
         self.lidar_model = lidar_model
         self.reorder_window_ns = int(reorder_window_ns)
         self._tmp: tempfile.TemporaryDirectory | None = None

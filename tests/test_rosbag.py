@@ -894,3 +894,33 @@ def test_an_iterator_outliving_its_closed_bag_says_the_bag_was_closed(shared_dat
             next(it)
     with pytest.raises(ReaderError, match="husky_imu_gps.bag: recording is closed"):
         iter(rec)
+
+
+@pytest.mark.parametrize(
+    ("option", "value", "message"),
+    [
+        # before: azimuth-timed scans stamped at -7.8e18 ns (numpy cast warning), nothing skipped
+        ("scan_period_s", float("nan"), r"scan_period_s must be a sweep time in \(0, 1\] s, got nan"),
+        ("scan_period_s", 100_000_000, r"scan_period_s must be a sweep time in \(0, 1\] s, got 100000000"),  # 3-year sweep
+        # before: every cloud counted as a damaged message ('unknown point time unit')
+        ("point_time_unit", "msec", "point_time_unit must be one of s, ms, us, ns or None"),
+        ("point_time_absolute", "no", "point_time_absolute must be True, False or None"),  # was truthy: absolute
+        ("reorder_window_ns", 0.2, r"reorder_window_ns must be an integer >= 0 \(ns\), got 0.2"),  # was int(): 0 ns
+    ],
+)
+def test_bad_reader_options_are_one_config_error_naming_the_option(tmp_path, option, value, message):
+    from hw.errors import ConfigError
+
+    ang = -np.linspace(0, 2 * np.pi, 360, endpoint=False)
+    a = np.zeros(ang.size, np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")]))
+    a["x"], a["y"] = 10 * np.cos(ang), 10 * np.sin(ang)
+    path = tmp_path / "a.bag"
+    b = Ros1Bag(path)
+    b.cloud("/points", T0, a)
+    b.close()
+    with pytest.raises(ConfigError, match=f"RosbagRecording: {message}"):
+        open_recording(path, **{option: value})
+    with open_recording(path, scan_period_s=np.float64(0.1), point_time_absolute=np.bool_(False),
+                        reorder_window_ns=np.int64(0)) as rec:
+        (scan,) = list(rec)
+    assert scan.t_ns == T0 and scan.t_offset_ns[-1] < 100_000_000
