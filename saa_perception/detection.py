@@ -246,7 +246,9 @@ class IntruderDetector:
 
         static_map_world: (M, 3) world points of the localizer's map (optional; see the module's limitation: pass
         it as it was about a second ago). pose_cov: ownship pose covariance,
-        3x3 or 6x6 (see :meth:`covariance`). An empty scan raises :class:`DetectionError`; what happened to the
+        3x3 or 6x6 (see :meth:`covariance`). From a localizer state (:class:`saa_nav.states.NavStateEstimate`) pass
+        its position block ``covariance[3:6, 3:6]`` (world frame) as the live mode does: its ``[:6, :6]`` block has the
+        position in the world frame, not in the body frame of the 6x6 Pose3 convention. An empty scan raises :class:`DetectionError`; what happened to the
         points is in ``self.last`` (:class:`DetectionDiagnostics`).
         """
         if not isinstance(scan, LidarScan):
