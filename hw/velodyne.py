@@ -58,6 +58,7 @@ __all__ = [
     "decode_position_packet",
     "detect_model",
     "encode_vlp16_packets",
+    "packet_family",
 ]
 
 DATA_PACKET_SIZE = 1206
@@ -396,6 +397,32 @@ class VelodyneDecoder:
         return out
 
 
+def packet_family(packets: Sequence[bytes]) -> str | None:
+    """The laser family of a run of data packets by their period in the device clock: "VLP16" (1327 us per
+    single-return packet, 663.6 us dual; the VLP-16, Puck LITE and Puck Hi-Res) or "HDL32E" (553 / 276.5 us); None
+    when fewer than two packets or no period tells. A VLP-32C's period raises :class:`DecodeError` (not supported)."""
+    good = [p for p in packets if len(p) == DATA_PACKET_SIZE]
+    if len(good) < 2:
+        return None
+    buf = np.frombuffer(b"".join(good), np.uint8).reshape(-1, DATA_PACKET_SIZE)
+    dual = int(np.count_nonzero(buf[:, 1204] == RETURN_DUAL)) * 2 > buf.shape[0]
+    dt = np.diff(_u32(buf[:, 1200:1204]))
+    dt = dt[(dt > 0) & (dt < 100_000)]
+    if not dt.size:
+        return None
+    period_us = float(np.median(dt)) * (2 if dual else 1)
+    for name in ("VLP16", "HDL32E"):
+        if abs(period_us - MODELS[name].packet_ns / 1000) < 15:
+            return name
+    if abs(period_us - 663.552) < 15:
+        product = int(np.bincount(buf[:, 1205]).argmax())
+        raise DecodeError(
+            f"Velodyne packets every {period_us / (2 if dual else 1):.1f} us look like a VLP-32C "
+            f"(product id 0x{product:02x}), which this decoder does not support"
+        )
+    return None
+
+
 def detect_model(packets: Sequence[bytes]) -> str:
     """Guess the sensor model of a run of data packets (at least one).
 
@@ -409,21 +436,7 @@ def detect_model(packets: Sequence[bytes]) -> str:
         raise DecodeError("cannot detect the Velodyne model: no 1206-byte data packet")
     buf = np.frombuffer(b"".join(good), np.uint8).reshape(-1, DATA_PACKET_SIZE)
     product = int(np.bincount(buf[:, 1205]).argmax())
-    dual = int(np.count_nonzero(buf[:, 1204] == RETURN_DUAL)) * 2 > buf.shape[0]
-    family = None
-    if buf.shape[0] >= 2:
-        dt = np.diff(_u32(buf[:, 1200:1204]))
-        dt = dt[(dt > 0) & (dt < 100_000)]
-        if dt.size:
-            period_us = float(np.median(dt)) * (2 if dual else 1)
-            for name in ("VLP16", "HDL32E"):
-                if abs(period_us - MODELS[name].packet_ns / 1000) < 15:
-                    family = name
-            if family is None and abs(period_us - 663.552) < 15:
-                raise DecodeError(
-                    f"Velodyne packets every {period_us / (2 if dual else 1):.1f} us look like a VLP-32C "
-                    f"(product id 0x{product:02x}), which this decoder does not support"
-                )
+    family = packet_family(good)
     if family is None:
         by_byte = {0x21: "HDL32E", 0x22: "VLP16", 0x24: "PUCK_HIRES"}
         if product not in by_byte:
@@ -771,6 +784,9 @@ class PcapRecording(Recording):
         skipped.
     Times: the pcap capture time supplies the hour of each packet's top-of-hour timestamp (module docstring).
     kinds: record kinds to yield, as for the other readers: without "lidar" the recording is empty.
+    check_model: a model given that the packets' period contradicts (an HDL-32E's for a 16-laser model, or the
+        other way round) is a :class:`ReaderError`, since every point would take the wrong beam geometry without a
+        word; False decodes as told (reproducing a peer tool that trusts a wrong product byte).
     """
 
     def __init__(
@@ -786,6 +802,7 @@ class PcapRecording(Recording):
         ros_azimuth: bool = False,
         batch_packets: int = 256,
         kinds: Sequence[str] | None = None,
+        check_model: bool = True,
     ) -> None:
         super().__init__(Path(path))
         if not self.path.is_file():
@@ -801,7 +818,7 @@ class PcapRecording(Recording):
         self.n_position_packets = 0
         self.position_errors: list[str] = []
         self._counts: Counter | None = None
-        want = (lidar_model or model).upper()
+        want = given = (lidar_model or model).upper()
         if want == "AUTO":
             first = self._first_data_packets(64)
             if not first:
@@ -811,6 +828,20 @@ class PcapRecording(Recording):
             except DecodeError as err:
                 raise ReaderError(f"{self.path}: {err}") from err
         self.model = _model(want).name
+        if given != "AUTO" and check_model:
+            # A model given that the packets' own period contradicts decodes every point with the wrong beam
+            # geometry, without a word: refused (the product-id byte may lie, the period does not).
+            try:
+                family = packet_family(self._first_data_packets(64))
+            except DecodeError as err:
+                raise ReaderError(f"{self.path}: {err}") from err
+            mine = "HDL32E" if self.model == "HDL32E" else "VLP16"
+            if family is not None and family != mine:
+                raise ReaderError(
+                    f"{self.path}: model {self.model} given, but its packets come at the period of "
+                    f"{'an HDL-32E' if family == 'HDL32E' else 'the 16-laser family (VLP-16, Puck LITE, Puck Hi-Res)'}: "
+                    "leave the model out (auto) or give the right one"
+                )
 
     @property
     def stream_name(self) -> str:

@@ -24,6 +24,7 @@ from hw.velodyne import (
     decode_position_packet,
     detect_model,
     encode_vlp16_packets,
+    packet_family,
     resolve_hour,
 )
 
@@ -182,8 +183,23 @@ def test_vlp16_pcap_as_hdl32e_reproduces_the_peer_default(shared_data):
     pk, ht = _packets(path)
     peer = _peer(pk, ht)
     assert peer[4] == [18154, 1425]
-    scans = list(PcapRecording(path, model="HDL32E", ros_azimuth=True))
+    scans = list(PcapRecording(path, model="HDL32E", ros_azimuth=True, check_model=False))
     _check_against_peer(scans, peer)
+
+
+def test_a_model_the_packet_period_contradicts_is_refused(shared_data):
+    # before: open_recording(hdl32.pcap, lidar_model="VLP16") decoded HDL-32E packets with the VLP-16's 16 beams
+    # without a word; the period (553 us against 1327 us a packet) tells the two families apart, the byte may lie
+    hdl, vlp = data_file(shared_data, "lidar_pcap/hdl32.pcap"), data_file(shared_data, "lidar_pcap/vlp16.pcap")
+    for path, model, family in ((hdl, "VLP16", "an HDL-32E"), (hdl, "PUCK_HIRES", "an HDL-32E"),
+                                (vlp, "HDL32E", "the 16-laser family")):
+        with pytest.raises(ReaderError, match=rf"{path}: model {model} given, but its packets come at the period "
+                                              rf"of {family}"):
+            open_recording(path, lidar_model=model)
+    assert open_recording(hdl, lidar_model="HDL32E").model == "HDL32E"
+    assert open_recording(vlp, lidar_model="PUCK_HIRES").model == "PUCK_HIRES"  # same family: the user's call
+    assert PcapRecording(hdl, model="VLP16", check_model=False).model == "VLP16"  # as told
+    assert packet_family(_packets(vlp)[0][:1]) is None  # one packet: no period
 
 
 def test_hdl32_and_example_pcaps_match_velodyne_decoder(shared_data):
