@@ -140,6 +140,19 @@ class DetectionConfig(_Strict):
         " on its own (the tracker's M-of-N confirmation does the rest)",
     )
     confirm_gate_m: float = Field(1.5, gt=0, description="largest move of a candidate between two scans (15 m/s at 10 Hz)")
+    confirm_window_scans: int = Field(
+        3, ge=1, le=10,
+        description="confirm_scans 2: the candidate that confirms may be in any of this many previous scans (the gate "
+        "grows by confirm_gate_m per scan elapsed); 1: the previous scan only (until session 29). An intruder at "
+        "8-12 m is crossed by one beam in one sweep and by none in the next, and the previous scan alone dropped "
+        "those hits: a head-on Phantom 4 hit in the sweeps at 11.0, 10.6, 9.3, 8.4 and 8.0 m was reported at 10.6 "
+        "and 8.0 m only. 3 against 1: saa-eval --sensing lidar, 100 encounters seed 7, predictive: envelope NMACs "
+        "8 -> 5 of 70 (13, 14, 28 fixed, none new), all NMACs 30 -> 23, LoWC 50 -> 43, return p95 9.9 -> 10.4 s "
+        "(the field's 11.9), dev p95 7.36 -> 7.50 m (7.63); KITTI's 10 street scans no false detection with either; "
+        "two simulated 40 s city flights no false detection with either, detected when visible at 7-10 m 0.62 -> "
+        "0.88 and 0.87 -> 0.96. confirm_scans 1 instead: 5 envelope NMACs too but dev p95 8.11 m, and 6 false "
+        "detections in the KITTI scans",
+    )
     range_sigma_m: float = Field(0.03, ge=0, description="1-sigma range noise (VLP-16 datasheet)")
     azimuth_sigma_rad: float = Field(
         math.radians(0.2) / math.sqrt(12.0), ge=0, description="azimuth quantisation (0.2 deg step, uniform)"

@@ -16,8 +16,10 @@ Per scan (world frame = gravity-aligned, z up; the scan's pose ``T_world_lidar``
    clusters too big to be a drone) rejects a candidate that lies in it (a piece of a tree that looks drone-sized
    from here but was part of the crown from elsewhere); the localizer's world-frame map, when given, rejects a
    candidate whose points it explains;
-7. with ``confirm_scans = 2`` (default) a candidate is reported only when the previous scan had one within
-   ``confirm_gate_m``: one-scan clutter goes, a real intruder costs one scan of latency;
+7. with ``confirm_scans = 2`` (default) a candidate is reported only when one of the previous
+   ``confirm_window_scans`` (3) scans had one within ``confirm_gate_m`` per scan elapsed: one-scan clutter goes, a
+   real intruder costs one scan of latency, and one crossed by a beam only every other sweep (at range, between the
+   VLP-16's beams) is still reported;
 8. the survivors become detections with a range-dependent covariance (see :meth:`IntruderDetector.covariance`).
 
 Limitation, by design: anything the static map holds is static to this detector. A map of every point (KISS-ICP
@@ -32,6 +34,7 @@ Pure: numpy / scipy, no I/O.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -154,7 +157,8 @@ class IntruderDetector:
         self._mem_keys = np.zeros(0, dtype=np.int64)
         self._mem_seen = np.zeros(0, dtype=np.int64)
         self._scan_index = 0
-        self._prev_candidates = np.zeros((0, 3))
+        # candidate centres of the last confirm_window_scans scans, newest last (an empty array: none that scan)
+        self._prev_candidates: deque[np.ndarray] = deque(maxlen=self.config.detection.confirm_window_scans)
         self.last = DetectionDiagnostics()
 
     @staticmethod
@@ -270,7 +274,7 @@ class IntruderDetector:
         far = rng_l >= cfg.min_range_m
         diag.n_near = int(pl.shape[0] - far.sum())
         if not far.any():
-            self._prev_candidates = np.zeros((0, 3))  # nothing seen: nothing to confirm against next scan
+            self._prev_candidates.append(np.zeros((0, 3)))  # nothing seen: nothing to confirm against next scan
             return []
         idx_scan = np.flatnonzero(far)
         pl, rng_l = pl[idx_scan], rng_l[idx_scan]
@@ -282,7 +286,7 @@ class IntruderDetector:
         in_seg = rng_l <= cfg.segment_range_m
         seg_idx = np.flatnonzero(in_seg)
         if seg_idx.size == 0:
-            self._prev_candidates = np.zeros((0, 3))
+            self._prev_candidates.append(np.zeros((0, 3)))
             return []
         seg = self.segmenter.segment(pw[seg_idx], viewpoint_m=t)
         diag.segmentation = seg
@@ -373,10 +377,12 @@ class IntruderDetector:
             static[ci[order]] = (large | low | explained)[ls]
             candidates_now = cen[keep_ids] if keep_ids else candidates_now
             if cfg.confirm_scans == 2:
-                prev = self._prev_candidates
+                # a candidate within confirm_gate_m per scan elapsed of one in the previous confirm_window_scans scans
+                hist = list(self._prev_candidates)[::-1]  # the previous scan first
                 confirmed = [
                     k for k in keep_ids
-                    if prev.shape[0] and np.min(np.linalg.norm(prev - cen[k], axis=1)) <= cfg.confirm_gate_m
+                    if any(prev.shape[0] and np.min(np.linalg.norm(prev - cen[k], axis=1)) <= cfg.confirm_gate_m * (j + 1)
+                           for j, prev in enumerate(hist))
                 ]
                 rejected["unconfirmed"] = len(keep_ids) - len(confirmed)
                 keep_ids = confirmed
@@ -404,7 +410,7 @@ class IntruderDetector:
         diag.rejected = rejected
         diag.n_detections = len(detections)
         diag.static_world = pw[static]
-        self._prev_candidates = candidates_now
+        self._prev_candidates.append(candidates_now)
         self._remember(np.concatenate(static_keys), scan_index)
         return detections
 

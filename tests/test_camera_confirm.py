@@ -242,10 +242,16 @@ def sim31():
     return fc, plan, list(simulate_flight(fc, plan))
 
 
-def _run(fc, plan, recs, camera: bool, tracker=None):
+# The detector confirming a candidate against the previous scan only (confirm_window_scans 1, the default until session
+# 29): seed 31's intruder is then detected on about one scan in three at first, the sparse case in which the camera's
+# early confirmation shows (with the 3-scan window the LIDAR alone confirms it within a scan of the camera).
+SPARSE = {"detection": {"confirm_window_scans": 1}}
+
+
+def _run(fc, plan, recs, camera: bool, tracker=None, perception=None):
     intr = CameraIntrinsics.from_rig(fc.rig.camera)
     cc = CameraConfirmer(intr, fc.rig.T_body_cam) if camera else None
-    pipe = IntruderPipeline(T_body_lidar=fc.rig.T_body_lidar, camera=cc, tracker=tracker)
+    pipe = IntruderPipeline(perception, T_body_lidar=fc.rig.T_body_lidar, camera=cc, tracker=tracker)
     dets, verdicts, tracks = [], [], []
     for r in recs:
         if not isinstance(r, LidarScan | CameraFrame):
@@ -327,8 +333,10 @@ def test_a_camera_confirmed_detection_confirms_its_track_at_once(sim31):
     Tracker.camera_confirm), and the first one (at 1.0 s) confirms the intruder's track, which then stays."""
     fc, plan, recs = sim31
     m_of_n = TrackerConfig(confirm_m=3, confirm_n=4)
-    _, _, tr0 = _run(fc, plan, recs, camera=True, tracker=m_of_n.model_copy(update={"camera_confirms": False}))
-    _, v1, tr1 = _run(fc, plan, recs, camera=True, tracker=m_of_n)
+    sparse = PerceptionConfig.model_validate(SPARSE)
+    _, _, tr0 = _run(fc, plan, recs, camera=True, tracker=m_of_n.model_copy(update={"camera_confirms": False}),
+                     perception=sparse)
+    _, v1, tr1 = _run(fc, plan, recs, camera=True, tracker=m_of_n, perception=sparse)
     c0 = _intruder_confirmed_scans(fc, plan, tr0)
     conf = _intruder_confirmed_scans(fc, plan, tr1)
     assert c0 and len(conf) >= len(c0) + 10 and conf[0] + 10 < c0[0]
@@ -470,7 +478,7 @@ def test_the_live_perception_worker_confirms_with_the_camera_as_the_offline_pipe
     m_of_n = {"confirm_m": 3, "confirm_n": 4}
 
     def live_run(camera_confirm: bool, judge_confirmed: bool = False):
-        cfg = SaaConfig.model_validate({"rig": fc.rig.model_dump(), "tracker": m_of_n,
+        cfg = SaaConfig.model_validate({"rig": fc.rig.model_dump(), "tracker": m_of_n, "perception": SPARSE,
                                         "live": {"camera": {}, "pipeline": {"camera_confirm": camera_confirm,
                                                                             "camera_judge_confirmed": judge_confirmed}}})
         work = PerceptionWork(cfg)
@@ -483,7 +491,8 @@ def test_the_live_perception_worker_confirms_with_the_camera_as_the_offline_pipe
                 tracks.append(work.scan(r, plan.T_world_lidar(np.array([t_s + 0.1]))[0], None)[0])
         return work, tracks
 
-    dets, verdicts, tr_off = _run(fc, plan, recs, camera=True, tracker=TrackerConfig(**m_of_n))
+    dets, verdicts, tr_off = _run(fc, plan, recs, camera=True, tracker=TrackerConfig(**m_of_n),
+                                  perception=PerceptionConfig.model_validate(SPARSE))
     n_frames = sum(isinstance(r, CameraFrame) for r in recs)
     for judge_confirmed in (True, False):
         work, tr_live = live_run(True, judge_confirmed)

@@ -95,6 +95,29 @@ def test_no_intruder_no_detection_and_range_limits():
     assert len(conf.detect(scan, T)) == 1
 
 
+def test_a_target_seen_every_other_scan_is_confirmed_within_the_window():
+    # An intruder at range is often crossed by one beam in one sweep and by none in the next (the VLP-16's 2 deg gap).
+    # With the previous scan only (confirm_window_scans 1, until session 29) such a target seen in scans 0, 2, 4 is
+    # never reported; with a window of 3 (the default) the candidate two scans back confirms it (the gate grows by confirm_gate_m per scan elapsed).
+    # A one-scan blip is never reported either way.
+    sensor = [0.0, 0.0, 3.0]
+    p = np.array([-12.0, 0.0, 3.0 + 12 * np.tan(np.radians(1))])
+    seen, empty = vlp16_scan(sensor, STREET + [(p, PHANTOM)]), vlp16_scan(sensor, STREET)
+    windowed = _D.model_copy(update={"detection": _D.detection.model_copy(update={"confirm_window_scans": 3})})
+    previous = _D.model_copy(update={"detection": _D.detection.model_copy(update={"confirm_window_scans": 1})})
+    assert _D.detection.confirm_window_scans == 3  # the default since session 29
+
+    def reported(cfg, pattern):
+        det = IntruderDetector(cfg)
+        return [len(_near(det.detect(*(seen if on else empty)), p)) for on in pattern]
+
+    assert reported(previous, [1, 0, 1, 0, 1]) == [0, 0, 0, 0, 0]
+    assert reported(windowed, [1, 0, 1, 0, 1]) == [0, 0, 1, 0, 1]
+    assert reported(windowed, [1, 0, 0, 1]) == [0, 0, 0, 1]  # three scans back: still inside the window
+    assert reported(windowed, [1, 0, 0, 0, 1]) == [0, 0, 0, 0, 0]  # four: outside it
+    assert reported(windowed, [0, 1, 0, 0]) == [0, 0, 0, 0] and reported(previous, [1, 1]) == [0, 1]
+
+
 def test_covariance_grows_with_range_and_folds_in_pose():
     det = IntruderDetector(T_body_lidar=np.eye(4))
     cfg = det.config.detection
