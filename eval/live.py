@@ -842,14 +842,8 @@ class LiveApp:
         left = next((m for m in heard if m is not None and link.kind in COMMAND_MODES
                      and m not in COMMAND_MODES[link.kind]), None)
         if left is not None:
-            text = (f"session ended while commanding ({why}): the autopilot is in {left} now (the pilot's or a "
-                    "ground station's mode): nothing sent; stopped commanding")
-            t = self.clock_ns()
-            self.report.events.append((t, text))
-            try:
-                self._rec_json("events", t, {"t_ns": t, "event": text})
-            except Exception:  # noqa: BLE001 - a failed recording: the report has it
-                pass
+            self._hand_over_event(f"session ended while commanding ({why}): the autopilot is in {left} now (the "
+                                  "pilot's or a ground station's mode): nothing sent; stopped commanding")
             return
         mode = self.cfg.live.supervisor.hold_mode(link.kind)
         done = []
@@ -865,8 +859,11 @@ class LiveApp:
             done.append(f"{mode} asked for")
         except Exception:  # noqa: BLE001 - as above
             pass
-        text = (f"session ended while commanding ({why}): " + (", ".join(done) or "nothing could be sent")
-                + "; stopped commanding")
+        self._hand_over_event(f"session ended while commanding ({why}): " + (", ".join(done) or "nothing could be "
+                              "sent") + "; stopped commanding")
+
+    def _hand_over_event(self, text: str) -> None:
+        """The hand-over's event: in the report whatever happens, in the recording when that still works."""
         t = self.clock_ns()
         self.report.events.append((t, text))
         try:
