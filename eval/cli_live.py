@@ -103,6 +103,12 @@ def replay(
         raise FileNotFoundError(f"recording not found: {recording}")
     if device_file is not None:
         check_output_file(device_file, "--device-file")  # before the pty and the sockets are opened
+    if recording.suffix.lower() not in (".pcap", ".pcapng"):
+        from hw.recording import open_recording
+
+        # A recording with nothing readable fails here, in one line, before the banner names a pty to use.
+        with open_recording(recording, kinds=["lidar", "imu", "gnss"]) as rec:
+            next(iter(rec), None)
     con = Console(stderr=True)
     with LiveStreamer(recording, lidar_port=lidar_port, position_port=position_port, speed=speed,
                       max_duration_s=duration, start_delay_s=delay) as st:

@@ -283,6 +283,16 @@ def test_replay_device_file_is_checked_before_the_pty_and_a_write_error_names_it
     assert code == 1 and err.splitlines()[-1] == "saa: error: --device-file /dev/full: cannot write: No space left on device"
 
 
+def test_replay_of_a_recording_with_nothing_readable_is_one_error_before_the_banner(tmp_path, monkeypatch, capsys):
+    # before: the banner ("VN-200 -> /dev/pts/N (use it as vn200.port)") came first, then the error line
+    from tests.test_cli_bad_input import one_error
+
+    vn = tmp_path / "bad.vnbin"
+    vn.write_bytes(bytes(range(256)) * 20)  # no 0xFA-synced packet with a valid CRC anywhere
+    err = one_error(monkeypatch, capsys, "replay", vn, "--to-live", "--duration", "0.05")
+    assert err.startswith(f"saa: error: {vn}: no valid VectorNav binary packet") and "VN-200 ->" not in err
+
+
 def test_a_tcp_autopilot_link_closed_and_back_is_an_event_each_way():
     import types
 
