@@ -825,7 +825,7 @@ class LiveApp:
         (ArduCopter GUID_TIMEOUT 3 s, PX4 COM_OF_LOSS_T 1 s) with nothing sensing for it. Each part is tried on its
         own: the link or the recording may be what failed. Nothing is sent when the link has heard a mode other than
         OFFBOARD/GUIDED since the supervisor's last step: the pilot's choice stands."""
-        from saa_guidance.supervisor import SupervisorState
+        from saa_guidance.supervisor import COMMAND_MODES, SupervisorState
 
         sup, link = self.supervisor, self.link
         if sup is None or link is None or sup.state not in (SupervisorState.ACTIVE, SupervisorState.FAILSAFE):
@@ -833,8 +833,6 @@ class LiveApp:
         # The supervisor's state is that of its last step; the link may have heard since (the loop polls it every
         # iteration, the supervisor steps at the setpoint rate, and an error or Ctrl-C comes anywhere). A mode other
         # than OFFBOARD/GUIDED heard since is the pilot's or a ground station's: it is not overridden by the hold mode.
-        from saa_guidance.supervisor import COMMAND_MODES
-
         try:
             heard = [m for m, _ in link.take_heartbeats()] + [link.mode]
         except Exception:  # noqa: BLE001 - the link may be what failed; the hand-over still goes on
